@@ -19,7 +19,7 @@ import time
 import numpy as np
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-NAVCAM = ROOT.parent / "shared" / "fixtures" / "m2020_navcam_left_sol629.json"
+NAVCAM = ROOT / "tests" / "fixtures" / "m2020_navcam_left_sol629.json"
 
 
 def _dot(a, b):

@@ -3,14 +3,15 @@ import pathlib
 import pytest
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-SHARED = ROOT.parent / "shared"
+# Everything the tests read ships in the repository (tests/fixtures/README.md says where each file came from).
+FIXTURES = ROOT / "tests" / "fixtures"
+NAVCAM_JSON = FIXTURES / "m2020_navcam_left_sol629.json"
+NAVCAM_LABEL = FIXTURES / "pds4" / "NLF_0629_0722782785_631ECM_N0301344NCAM00427_06_095J01.xml"
 
 
 @pytest.fixture(scope="session")
-def shared_dir() -> pathlib.Path:
-    if not SHARED.is_dir():
-        pytest.fail(f"../shared not found beside the project at {SHARED}")
-    return SHARED
+def fixtures_dir() -> pathlib.Path:
+    return FIXTURES
 
 
 # A small synthetic world (the `ci` preset of jtrav/sim, seed 0), simulated once per test session

@@ -11,13 +11,13 @@ import sys
 import numpy as np
 import pytest
 
-from conftest import ROOT, SHARED
+from conftest import NAVCAM_JSON, NAVCAM_LABEL, ROOT
 from jtrav.deploy import cahvore
 from jtrav.deploy.cahvore import CameraModel
 
 REF = json.loads((pathlib.Path(__file__).parent / "fixtures" / "cahvore_reference.json").read_text())
 NAMES = list(REF["models"])
-LABEL = SHARED / "fixtures" / "pds4" / "NLF_0629_0722782785_631ECM_N0301344NCAM00427_06_095J01.xml"
+LABEL = NAVCAM_LABEL
 
 
 def model(name) -> CameraModel:
@@ -26,7 +26,7 @@ def model(name) -> CameraModel:
 
 @pytest.fixture(scope="module")
 def navcam():
-    return CameraModel.from_dict(json.loads((SHARED / "fixtures" / "m2020_navcam_left_sol629.json").read_text()))
+    return CameraModel.from_dict(json.loads(NAVCAM_JSON.read_text()))
 
 
 def grid(m, step):

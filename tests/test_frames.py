@@ -5,10 +5,10 @@ import math
 import numpy as np
 import pytest
 
-from conftest import SHARED
+from conftest import NAVCAM_LABEL
 from jtrav.deploy import frames as fr
 
-LABEL = SHARED / "fixtures" / "pds4" / "NLF_0629_0722782785_631ECM_N0301344NCAM00427_06_095J01.xml"
+LABEL = NAVCAM_LABEL
 
 
 def rx(a):

@@ -13,9 +13,9 @@ from jtrav.deploy.cahvore import CameraModel
 
 
 @pytest.fixture(scope="module")
-def cam(shared_dir):
+def cam(fixtures_dir):
     """The real NavCam model, uncropped to the full sensor, turned to look 40 deg down the +x axis, 16x binned."""
-    m = CameraModel.from_dict(json.loads((shared_dir / "fixtures/m2020_navcam_left_sol629.json").read_text()))
+    m = CameraModel.from_dict(json.loads((fixtures_dir / "m2020_navcam_left_sol629.json").read_text()))
     m = dataclasses.replace(m, H=m.H + 1273 * m.A, V=m.V + 953 * m.A, width=5120, height=3840)
     yaw, pitch = np.arctan2(m.A[1], m.A[0]), np.arcsin(m.A[2])
     R = frames.euler_to_matrix(0.0, pitch - np.deg2rad(40), 0.0) @ frames.euler_to_matrix(0.0, 0.0, -yaw)

@@ -127,7 +127,7 @@ class CameraModel:
 
     @classmethod
     def from_dict(cls, d: Mapping) -> "CameraModel":
-        """From a dict with the keys of `to_dict` (as in shared/fixtures/*.json); others are ignored."""
+        """From a dict with the keys of `to_dict` (as in tests/fixtures/*.json); others are ignored."""
         if not isinstance(d, Mapping):
             raise ValueError(f"camera model must be a mapping, got {type(d).__name__}")
         if "type" not in d:

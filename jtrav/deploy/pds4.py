@@ -1,7 +1,7 @@
 """Small readers for the geometry parts of Mars 2020 PDS4 labels (standard library XML only).
 
 Element names follow the PDS4 geometry (geom) and imaging (img) local data dictionaries, as
-written in the NavCam label `shared/fixtures/pds4/NLF_0629_...xml`:
+written in the NavCam label `tests/fixtures/pds4/NLF_0629_...xml`:
 - `geom:Camera_Model_Parameters/geom:CAHVORE_Model` (or `CAHVOR_Model`, `CAHV_Model`) holds the
   vectors `Vector_Center` (C), `Vector_Axis` (A), `Vector_Horizontal` (H), `Vector_Vertical` (V),
   `Vector_Optical` (O), `Radial_Terms` (R), `Entrance_Terms` (E) and `cahvore_model_type`,

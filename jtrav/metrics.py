@@ -1,7 +1,15 @@
-"""Evaluation metrics: hazard detection (AUROC, AP, P/R/F1, max-F1), Spearman, quantile coverage.
+"""Evaluation metrics: hazard detection (AUROC, AP, P/R/F1, max-F1), Spearman, quantile coverage,
+and a per-sol bootstrap of all of them.
 
 Host-side NumPy (scikit-learn for the ROC/PR curves, SciPy for Spearman). "Unsafe" is the
 positive class; a pixel is predicted unsafe when its hazard score is >= the threshold.
+
+Bootstrap (`SolBootstrap`): test sols are resampled with replacement and the pixels keep their sol,
+so a resample is a vector of per-sol counts and every metric becomes a *weighted* metric (a pixel's
+weight = how often its sol was drawn). `Ranked` sorts a score once and then gives the weighted ROC /
+PR statistics of any resample in O(N); `RankedPair` does the same for Spearman. Both equal the
+scikit-learn / SciPy values on the replicated sample (tests check it, ties included). Distinct
+count vectors are evaluated once (3 test sols have only 10 distinct resamples).
 
 Degenerate input, by rule:
 - Wrong shapes, NaN or infinite scores, labels other than 0/1 -> ValueError naming the argument.
@@ -23,7 +31,7 @@ import scipy.stats
 from sklearn.metrics import average_precision_score, precision_recall_curve, roc_auc_score
 
 __all__ = ["DegenerateMetricWarning", "hazard_metrics", "threshold_for_max_f1", "spearman",
-           "quantile_coverage"]
+           "quantile_coverage", "median_coverage", "Ranked", "RankedPair", "SolBootstrap", "interval"]
 
 HAZARD_KEYS = ("auroc", "ap", "precision", "recall", "f1", "max_f1")
 
@@ -160,3 +168,147 @@ def quantile_coverage(q_Nx3, y_N) -> float:
     if y_N.size == 0:
         return _undefined("quantile_coverage", "no rows")
     return float(np.mean((y_N >= lo_N) & (y_N <= hi_N)))
+
+
+def median_coverage(q_Nx3, y_N) -> float:
+    """Fraction of y at or below q50 (column 1): 0.5 for a calibrated median; NaN if empty."""
+    q_Nx3 = np.asarray(q_Nx3)
+    if q_Nx3.ndim != 2 or q_Nx3.shape[1] != 3:
+        raise ValueError(f"q_Nx3 must have shape (N, 3), got {q_Nx3.shape}")
+    med_N, y_N = _finite_1d(q_Nx3[:, 1], "q_Nx3[:, 1]"), _finite_1d(y_N, "y_N")
+    if y_N.shape != med_N.shape:
+        raise ValueError(f"y_N has shape {y_N.shape}, q_Nx3 has {med_N.shape[0]} rows")
+    if y_N.size == 0:
+        return _undefined("median_coverage", "no rows")
+    return float(np.mean(y_N <= med_N))
+
+
+# --- weighted statistics for the bootstrap ----------------------------------------------------------
+RANKED_KEYS = ("auroc", "ap", "max_f1", "precision", "recall", "f1")
+
+
+class Ranked:
+    """One score sorted once: weighted AUROC, AP, max-F1 and P/R/F1 at a threshold in O(N) per weight.
+
+    With unit weights the values equal `hazard_metrics` (scikit-learn's AUROC with ties counted
+    one half, its step-wise AP over distinct thresholds); with integer weights they equal those of
+    the sample with each row repeated weight times. Undefined values are NaN, silently (a
+    bootstrap resample may hold one class only).
+    """
+
+    def __init__(self, score_N, unsafe_N, *, threshold=None):
+        score_N, unsafe_N = _scores_and_labels(score_N, unsafe_N)
+        self.order = np.argsort(-score_N, kind="stable")
+        s = score_N[self.order]
+        self.pos = unsafe_N[self.order].astype(np.float64)
+        self.ends = np.flatnonzero(np.r_[s[1:] != s[:-1], True]) if s.size else np.zeros(0, int)
+        # rows with score >= threshold are the first n_alarm of the descending order
+        self.n_alarm = None if threshold is None else int(np.searchsorted(-s, -float(threshold), side="right"))
+        self.n = s.size
+
+    def stats(self, weight_N=None) -> np.ndarray:
+        """[auroc, ap, max_f1, precision, recall, f1] (RANKED_KEYS) under per-row weights."""
+        nan = np.full(len(RANKED_KEYS), np.nan)
+        if self.n == 0:
+            return nan
+        w = np.ones(self.n) if weight_N is None else np.asarray(weight_N, np.float64)[self.order]
+        wp = w * self.pos
+        ctp, cfp = np.cumsum(wp), np.cumsum(w - wp)
+        tp, fp = ctp[self.ends], cfp[self.ends]
+        P, N = tp[-1], fp[-1]
+        out = nan
+        if P > 0 and N > 0:
+            tp0, fp0 = np.r_[0.0, tp[:-1]], np.r_[0.0, fp[:-1]]
+            out[0] = float(np.sum((fp - fp0) * (tp + tp0)) / (2 * P * N))
+        if P > 0:
+            prec = np.divide(tp, tp + fp, out=np.zeros_like(tp), where=(tp + fp) > 0)
+            out[1] = float(np.sum((tp - np.r_[0.0, tp[:-1]]) / P * prec))
+            out[2] = float(np.max(2 * tp / (P + tp + fp)))
+        if self.n_alarm is not None:
+            k = self.n_alarm
+            a_tp, a_fp = (ctp[k - 1], cfp[k - 1]) if k else (0.0, 0.0)
+            if a_tp + a_fp > 0:
+                out[3] = a_tp / (a_tp + a_fp)
+            if P > 0:
+                out[4] = a_tp / P
+                out[5] = 2 * a_tp / (P + a_tp + a_fp)
+        return out
+
+
+class RankedPair:
+    """Spearman rho of (x, y) under per-row weights, both sorted once.
+
+    Ranks are the mid-ranks of the weighted sample (a tie group occupying weighted positions
+    c+1 .. c+W gets c + (W + 1) / 2), then a weighted Pearson correlation: with integer weights this
+    is scipy.stats.spearmanr of the sample with each row repeated weight times.
+    """
+
+    def __init__(self, x_N, y_N):
+        x_N, y_N = _finite_1d(x_N, "x_N"), _finite_1d(y_N, "y_N")
+        if x_N.shape != y_N.shape:
+            raise ValueError(f"x_N has shape {x_N.shape}, y_N has shape {y_N.shape}")
+        self.n = x_N.size
+        self.groups = [np.unique(v, return_inverse=True)[1].ravel() for v in (x_N, y_N)]
+
+    def _ranks(self, gid, w):
+        Wg = np.bincount(gid, weights=w)
+        return (np.cumsum(Wg) - Wg + (Wg + 1) / 2)[gid]
+
+    def rho(self, weight_N=None) -> float:
+        if self.n < 2:
+            return float("nan")
+        w = np.ones(self.n) if weight_N is None else np.asarray(weight_N, np.float64)
+        rx, ry = (self._ranks(g, w) for g in self.groups)
+        W = w.sum()
+        if W <= 0:
+            return float("nan")
+        dx, dy = rx - np.sum(w * rx) / W, ry - np.sum(w * ry) / W
+        vx, vy = np.sum(w * dx * dx), np.sum(w * dy * dy)
+        if vx <= 1e-12 * W * W or vy <= 1e-12 * W * W:
+            return float("nan")
+        return float(np.sum(w * dx * dy) / np.sqrt(vx * vy))
+
+
+class SolBootstrap:
+    """Resamples of whole sols (with replacement), shared by every statistic of one evaluation.
+
+    `counts_BxG[b, g]` = how often sol `sols[g]` was drawn in resample b (G draws of G sols,
+    seeded). `run(stat, sol_N)` evaluates `stat(weight_N) -> 1-d array` once per distinct count
+    vector, with weight_N = the count of each row's sol, and returns the B x K values; statistics
+    run on the same resamples are paired (a difference of two is the bootstrap of the difference).
+    """
+
+    def __init__(self, sols, *, n_boot: int = 1000, seed: int = 0):
+        self.sols = np.unique(np.asarray(sols))
+        if self.sols.size == 0:
+            raise ValueError("SolBootstrap: no sols to resample")
+        if n_boot < 1:
+            raise ValueError(f"n_boot must be >= 1, got {n_boot}")
+        G = self.sols.size
+        self.counts_BxG = np.random.default_rng(seed).multinomial(G, np.full(G, 1.0 / G), size=int(n_boot))
+        self._uniq, inv = np.unique(self.counts_BxG, axis=0, return_inverse=True)
+        self._inv = np.asarray(inv).ravel()
+        self.n_boot, self.seed = int(n_boot), int(seed)
+
+    @property
+    def n_distinct(self) -> int:
+        return len(self._uniq)
+
+    def run(self, stat, sol_N) -> np.ndarray:
+        pos_N = np.searchsorted(self.sols, np.asarray(sol_N))
+        if pos_N.size and (pos_N.max() >= self.sols.size or np.any(self.sols[pos_N] != np.asarray(sol_N))):
+            raise ValueError("SolBootstrap.run: sol_N holds a sol that is not one of the resampled sols")
+        vals = np.array([np.atleast_1d(np.asarray(stat(u[pos_N].astype(np.float64)), np.float64))
+                         for u in self._uniq])
+        return vals[self._inv]
+
+
+def interval(values_B, *, level: float = 0.95) -> tuple[float, float]:
+    """Percentile interval of the finite bootstrap values (NaN, NaN if none is finite)."""
+    v = np.asarray(values_B, np.float64)
+    v = v[np.isfinite(v)]
+    if v.size == 0:
+        return float("nan"), float("nan")
+    a = 100 * (1 - level) / 2
+    lo, hi = np.percentile(v, [a, 100 - a])
+    return float(lo), float(hi)

@@ -131,3 +131,105 @@ def test_no_warning_on_ordinary_input():
         warnings.simplefilter("error")
         metrics.hazard_metrics(SCORE, UNSAFE, threshold=0.35)
         metrics.spearman([1, 2, 3], [1, 3, 2])
+
+
+# --- weighted statistics of the bootstrap against scikit-learn / SciPy on the replicated sample -----
+def _tied(rng, n):
+    score = np.round(rng.uniform(size=n), 1)  # ~11 distinct values: many ties
+    unsafe = rng.uniform(size=n) < 0.3 + 0.4 * score
+    return score, unsafe
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_ranked_matches_sklearn_with_ties_and_weights(seed):
+    from sklearn.metrics import average_precision_score, roc_auc_score
+
+    rng = np.random.default_rng(seed)
+    score, unsafe = _tied(rng, 200)
+    thr = 0.5
+    r = metrics.Ranked(score, unsafe, threshold=thr)
+    got = dict(zip(metrics.RANKED_KEYS, r.stats()))
+    want = metrics.hazard_metrics(score, unsafe, threshold=thr)
+    for k in metrics.RANKED_KEYS:
+        assert got[k] == pytest.approx(want[k], abs=1e-12), k
+    w = rng.integers(0, 4, size=200)  # integer weights = rows repeated, zeros dropped
+    rep = np.repeat(np.arange(200), w)
+    got = dict(zip(metrics.RANKED_KEYS, r.stats(w)))
+    assert got["auroc"] == pytest.approx(roc_auc_score(unsafe[rep], score[rep]), abs=1e-12)
+    assert got["ap"] == pytest.approx(average_precision_score(unsafe[rep], score[rep]), abs=1e-12)
+    want = metrics.hazard_metrics(score[rep], unsafe[rep], threshold=thr)
+    for k in ("max_f1", "precision", "recall", "f1"):
+        assert got[k] == pytest.approx(want[k], abs=1e-12), k
+
+
+def test_ranked_one_class_is_nan_silently():
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        v = dict(zip(metrics.RANKED_KEYS, metrics.Ranked([0.1, 0.2, 0.3], [0, 1, 1], threshold=0.2).stats([1, 0, 0])))
+    assert math.isnan(v["auroc"]) and math.isnan(v["ap"]) and math.isnan(v["recall"])
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_ranked_pair_matches_scipy_spearman_with_ties_and_weights(seed):
+    import scipy.stats
+
+    rng = np.random.default_rng(seed)
+    x, y = np.round(rng.uniform(size=150), 1), np.round(rng.normal(size=150), 0)
+    p = metrics.RankedPair(x, y)
+    assert p.rho() == pytest.approx(scipy.stats.spearmanr(x, y).statistic, abs=1e-12)
+    w = rng.integers(0, 3, size=150)
+    rep = np.repeat(np.arange(150), w)
+    assert p.rho(w) == pytest.approx(scipy.stats.spearmanr(x[rep], y[rep]).statistic, abs=1e-12)
+    assert math.isnan(metrics.RankedPair([1, 1, 1], [1, 2, 3]).rho())
+
+
+def test_median_coverage_by_hand():
+    q = np.array([[0.0, 0.1, 0.2], [0.0, 0.2, 0.3], [0.0, 0.3, 0.4]])
+    assert metrics.median_coverage(q, np.array([0.1, 0.25, 0.0])) == pytest.approx(2 / 3)  # edge counts
+
+
+def test_bootstrap_is_seeded_and_resamples_whole_sols():
+    sols = np.repeat([3, 7, 9, 11], 5)
+    a = metrics.SolBootstrap(sols, n_boot=200, seed=4)
+    b = metrics.SolBootstrap(sols, n_boot=200, seed=4)
+    c = metrics.SolBootstrap(sols, n_boot=200, seed=5)
+    assert np.array_equal(a.counts_BxG, b.counts_BxG) and not np.array_equal(a.counts_BxG, c.counts_BxG)
+    assert np.all(a.counts_BxG.sum(1) == 4) and a.n_distinct <= 35  # C(7, 4) multisets of 4 sols
+    # weights are the counts of each row's sol, constant within a sol
+    seen = a.run(lambda w: w, sols)
+    for row, cnt in zip(seen, a.counts_BxG):
+        assert np.array_equal(row, np.repeat(cnt, 5))
+    with pytest.raises(ValueError, match="not one of"):
+        a.run(lambda w: w.sum(), np.array([3, 4]))
+
+
+def test_bootstrap_interval_contains_point_and_paired_difference_of_identical_is_zero():
+    rng = np.random.default_rng(0)
+    sols = np.repeat(np.arange(8), 40)
+    score, unsafe = _tied(rng, sols.size)
+    boot = metrics.SolBootstrap(sols, n_boot=1000, seed=0)
+    r1, r2 = metrics.Ranked(score, unsafe), metrics.Ranked(score.copy(), unsafe)
+    v1, v2 = boot.run(r1.stats, sols), boot.run(r2.stats, sols)
+    point = r1.stats()[0]
+    lo, hi = metrics.interval(v1[:, 0])
+    assert lo <= point <= hi and hi - lo > 0
+    d = v1 - v2
+    assert np.all(d[np.isfinite(d)] == 0.0)
+    assert metrics.interval(d[:, 0]) == (0.0, 0.0)
+    # a constant statistic has a zero-width interval; all-NaN gives NaN
+    assert metrics.interval(np.full(10, 0.3)) == (pytest.approx(0.3), pytest.approx(0.3))
+    assert all(math.isnan(v) for v in metrics.interval(np.full(3, np.nan)))
+
+
+def test_bootstrap_of_many_distinct_resamples_is_fast():
+    import time
+
+    rng = np.random.default_rng(1)
+    sols = rng.integers(0, 30, size=50_000)  # 30 sols: every resample is distinct
+    score, unsafe = _tied(rng, sols.size)
+    score = score + rng.uniform(size=sols.size) * 1e-3
+    r = metrics.Ranked(score, unsafe, threshold=0.5)
+    boot = metrics.SolBootstrap(sols, n_boot=200, seed=0)
+    t0 = time.perf_counter()
+    boot.run(r.stats, sols)
+    assert time.perf_counter() - t0 < 10  # measured ~3 ms a resample of 50k rows (2 shared cores)

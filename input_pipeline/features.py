@@ -9,12 +9,8 @@ with its own encoder). At the end `dataset_info.json`, `features.json` and `meta
 written; metadata records the encoder, grid, D, F, the label settings, the sols (name, region,
 split, counts) and the splits.
 
-Splits (`assign_splits`): the manifest's split of each sol when it has one (train | calib |
-test). Sols without one are assigned by a seeded rule, whole sols only: with at least three
-regions, whole regions are held out (regions shuffled with the seed; test takes regions until it
-has >= 20% of the sols, then calib likewise, the rest train, and train keeps at least one
-region); with fewer regions, sols are shuffled and test and calib get round(20%) each (at least
-one when there are three or more sols).
+Splits (`assign_splits`): the manifest's split of each sol when it has one; the others by the
+project's one split policy (`input_pipeline/splits.py`: whole sols, stratified by region).
 """
 
 from __future__ import annotations
@@ -64,40 +60,11 @@ class Settings:
         return hashlib.sha1(json.dumps(dataclasses.asdict(self), sort_keys=True).encode()).hexdigest()[:16]
 
 
-def assign_splits(sols, *, seed: int) -> dict[str, str]:
-    """Sol name -> split (module docstring); manifest splits are kept."""
-    out = {}
-    for s in sols:
-        if s.split is not None:
-            if SPLIT_ALIASES.get(s.split, s.split) not in SPLITS:
-                raise ValueError(f"sol {s.name}: manifest field 'split' is {s.split!r}, expected one of {SPLITS}")
-            out[s.name] = SPLIT_ALIASES.get(s.split, s.split)
-    todo = [s for s in sols if s.split is None]
-    if not todo:
-        return out
-    rng = np.random.default_rng(seed)
-    regions = sorted({s.region or s.name for s in todo})
-    n = len(todo)
-    if len(regions) >= 3:
-        order = [regions[i] for i in rng.permutation(len(regions))]
-        count = {r: sum((s.region or s.name) == r for s in todo) for r in regions}
-        assign, taken = {}, 0
-        for split in ("test", "calib"):
-            got = 0
-            while order[1:] and got < HOLDOUT_FRACTION * n:
-                r = order.pop(0)
-                assign[r], got = split, got + count[r]
-            taken += got
-        for r in order:
-            assign[r] = "train"
-        for s in todo:
-            out[s.name] = assign[s.region or s.name]
-    else:
-        perm = [todo[i] for i in rng.permutation(n)]
-        k = max(1, round(HOLDOUT_FRACTION * n)) if n >= 3 else 0
-        for i, s in enumerate(perm):
-            out[s.name] = "test" if i < k else "calib" if i < 2 * k else "train"
-    return out
+def assign_splits(sols, *, seed: int, holdout_region: str | None = None) -> dict[str, str]:
+    """Sol name -> split: the project's one split policy, `input_pipeline.splits.assign_splits`."""
+    from input_pipeline import splits
+
+    return splits.assign_splits(sols, seed=seed, holdout_region=holdout_region)
 
 
 # --------------------------------------------------------------------------------- one sol

@@ -195,6 +195,26 @@ class Truth:
     def trajectory(self) -> dict:
         return load_npz(self.path / "trajectory.npz", "truth trajectory")
 
+    INTERVAL_FIELDS = ("start_time", "end_time", "expected_slip", "class")
+
+    @functools.cached_property
+    def intervals(self) -> dict | None:
+        """Per VO interval (telemetry segment order): start_time, end_time, expected_slip (noise-free), class.
+
+        None for worlds written before truth/intervals.npz existed.
+        """
+        path = self.path / "intervals.npz"
+        if not path.exists():
+            return None
+        d = load_npz(path, "truth intervals")
+        for key in self.INTERVAL_FIELDS:
+            if key not in d:
+                raise DataError(f"{path}: field {key!r} is missing")
+        k = len(d["start_time"])
+        if any(np.ndim(d[key]) != 1 or len(d[key]) != k for key in self.INTERVAL_FIELDS):
+            raise DataError(f"{path}: fields {self.INTERVAL_FIELDS} must be 1-D of one length")
+        return {key: d[key] for key in self.INTERVAL_FIELDS}
+
     def index(self, x, y):
         """Nearest cell (i, j) of SITE (x, y) and whether it lies on the grid."""
         x0, y0 = self.origin_xy

@@ -6,7 +6,7 @@ import pytest
 from conftest import CI_WORLD_SEED
 from input_pipeline import m2020
 from jtrav.deploy import frames as rf
-from jtrav.sim import raymarch, render, rocks, rover, slip, world
+from jtrav.sim import classes, raymarch, render, rocks, rover, slip, world
 from jtrav.sim.presets import CLASS_INDEX, get_config
 from jtrav.sim.run import assign_sols
 
@@ -93,10 +93,10 @@ def test_shadow_map_matches_a_per_cell_sweep():
 def test_slip_curves_follow_the_logistic_fits():
     sand, bed = CLASS_INDEX["sand"], CLASS_INDEX["bedrock"]
     s = lambda c, th: float(slip.longitudinal(c, th))                # noqa: E731
-    flat_sand = slip.MODEL["sand"][3]
+    flat_sand = classes.get("sand").slip[3]
     assert s(sand, 13.5) == pytest.approx(flat_sand + (0.77 - flat_sand) / 2, abs=1e-6)   # theta50 is the midpoint
     assert s(sand, 17.0) > 0.6 > s(bed, 17.0)
-    assert s(bed, 24.0) == pytest.approx(slip.MODEL["bedrock"][3] + (0.77 - slip.MODEL["bedrock"][3]) / 2, abs=1e-6)
+    assert s(bed, 24.0) == pytest.approx(classes.get("bedrock").slip[3] + (0.77 - classes.get("bedrock").slip[3]) / 2, abs=1e-6)
     assert s(sand, -10.0) < s(sand, 0.0) < s(sand, 5.0)
 
 
@@ -221,3 +221,75 @@ def test_simulate_job_help():
     with pytest.raises(SystemExit) as e:
         simulate.main(["--help"])
     assert e.value.code == 0
+
+
+# ------------------------------------------------------------------ interval and dense truth
+class _PlaneTruth:
+    """A Truth-like grid: one class on a plane rising `deg` toward +x."""
+
+    def __init__(self, cls_name, deg, n=200, cell=0.05):
+        from jtrav.sim import classes
+        x = np.arange(n) * cell
+        self.height = np.repeat((np.tan(np.deg2rad(deg)) * x)[:, None], n, 1).astype(np.float32)
+        self.classes = np.full((n, n), classes.CLASS_INDEX[cls_name], np.uint8)
+        self.origin_xy, self.cell_m, self.class_names = (0.0, 0.0), cell, classes.CLASSES
+
+
+def test_vehicle_slip_toward_follows_the_heading():
+    from jtrav.sim import classes
+    sand = classes.CLASS_INDEX["sand"]
+    t = _PlaneTruth("sand", 12.0)
+    p = np.array([[5.0, 5.0]])
+    up = slip.vehicle_slip_toward(t, p, (2.0, 5.0))[0]            # driving toward +x: uphill
+    down = slip.vehicle_slip_toward(t, p, (8.0, 5.0))[0]
+    across = slip.vehicle_slip_toward(t, p, (5.0, 2.0))[0]
+    assert up == pytest.approx(float(slip.longitudinal(sand, 12.0)), rel=0.02)
+    assert down < float(slip.longitudinal(sand, 0.0))
+    lat = float(slip.lateral(sand, 12.0))
+    assert across == pytest.approx(float(slip.vehicle_slip(slip.longitudinal(sand, 0.0), lat)), rel=0.05)
+    assert down < across < up
+    exact = slip.vehicle_slip_toward(t, p, (2.0, 5.0), exact=True)[0]
+    assert exact == pytest.approx(up, rel=0.01)
+    assert np.isnan(slip.vehicle_slip_toward(t, np.array([[-1.0, 5.0], [np.nan, 1.0]]), (0.0, 0.0))).all()
+    t.class_names = ("sand",)
+    with pytest.raises(ValueError, match="classes"):
+        slip.vehicle_slip_toward(t, p, (2.0, 5.0))
+
+
+def test_interval_slip_is_the_measured_quantity_without_noise():
+    # one straight step: WO along the crabbed body axis, the true step along the path
+    s, lat, d = 0.2, 0.1, 0.04
+    c = np.arcsin(lat)
+    ds_wo = d * np.cos(c) / (1 - s)
+    err = np.array([ds_wo * np.cos(c) - d, ds_wo * np.sin(c)])
+    want = np.linalg.norm(err) / ds_wo
+    got = slip.interval_slip(np.full(25, s), np.full(25, lat), np.ones(25), np.full(25, d), np.full(25, 0.7))
+    assert got == pytest.approx(want, rel=1e-9) and float(slip.vehicle_slip(s, lat)) == pytest.approx(want, rel=1e-9)
+
+
+def test_intervals_truth_matches_telemetry_and_the_dense_truth(ci_world):
+    ds = m2020.open_dataset(ci_world)
+    gaps = []
+    for sol in ds.sols:
+        iv, tel, tr = sol.truth.intervals, sol.telemetry, sol.truth.trajectory
+        assert set(iv) == {"start_time", "end_time", "expected_slip", "class"}
+        assert np.array_equal(iv["start_time"], tel["segment_start_time"]) and np.array_equal(iv["end_time"], tel["segment_end_time"])
+        assert iv["expected_slip"].dtype == np.float32 and iv["class"].dtype == np.int32
+        assert ((iv["class"] >= 0) & (iv["class"] < len(sol.truth.class_names))).all()
+        assert np.median(np.abs(iv["expected_slip"] - tel["segment_slip"])) < 0.02
+        # the dense truth along the driven path, heading along the path, agrees with the interval truth
+        for k in range(len(iv["start_time"])):
+            m = (tr["time"] >= iv["start_time"][k]) & (tr["time"] < iv["end_time"][k])
+            p, yaw = tr["position"][m][::6, :2], tr["yaw"][m][::6]
+            back = p - np.stack([np.cos(yaw), np.sin(yaw)], 1)
+            dense = np.mean([slip.vehicle_slip_toward(sol.truth, p[i:i + 1], back[i])[0] for i in range(len(p))])
+            gaps.append(abs(dense - iv["expected_slip"][k]))
+    assert np.median(gaps) < 0.005 and np.max(gaps) < 0.03
+
+
+def test_truth_intervals_absent_is_none(ci_world, tmp_path):
+    import shutil
+    w = tmp_path / "w"
+    shutil.copytree(ci_world / world.sol_name(0), w / world.sol_name(0))
+    (w / world.sol_name(0) / "truth" / "intervals.npz").unlink()
+    assert m2020.Truth(w / world.sol_name(0) / "truth").intervals is None

@@ -19,6 +19,9 @@ def _parser():
     p.add_argument("--seed", type=int, default=0, help="world seed (default 0)")
     p.add_argument("--sols", type=int, default=None, help="number of sols (default: the preset's)")
     p.add_argument("--workers", type=int, default=1, help="processes, one sol each at a time (default 1)")
+    p.add_argument("--holdout-region", default=None, metavar="R",
+                   help="domain-shift split: every sol of region R is test, the other sols train/calibration "
+                        "(default: whole sols stratified by region)")
     p.add_argument("--yes", action="store_true", help="start the full preset after its projection")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
@@ -42,7 +45,8 @@ def main(argv: list[str]) -> int:
             print("simulate: add --yes to start", file=sys.stderr)
             return 2
     try:
-        res = run.simulate(args.out, args.preset, args.seed, args.sols, args.workers, progress=not args.quiet)
+        res = run.simulate(args.out, args.preset, args.seed, args.sols, args.workers, holdout_region=args.holdout_region,
+                           progress=not args.quiet)
     except ValueError as e:
         print(f"simulate: {e}", file=sys.stderr)
         return 2

@@ -9,12 +9,9 @@ import numpy as np
 from scipy import ndimage
 
 from jtrav.deploy import frames as fr
-from jtrav.sim import rover, slip
-from jtrav.sim.presets import CLASSES
+from jtrav.sim import classes, rover, slip
 
-# Vibration hardness per class (approximation): hard ground transmits wheel impacts, sand damps them.
-HARDNESS = dict(bedrock=1.0, layered_bedrock=1.0, regolith=0.7, gravel=0.9, sand=0.4, ripples=0.4, dune=0.35, rock=1.0)
-_HARD = np.array([HARDNESS[c] for c in CLASSES])
+_HARD = classes.table("hardness")   # vibration hardness per class (classes.py): sand damps impacts
 VIB_MPS2_PER_CM = 0.05      # vibration RMS per cm of wheel-scale roughness at full speed (approximation)
 IMU_NOISE_MPS2 = 0.003
 ENCODER_NOISE_RAD = 3e-4
@@ -31,12 +28,6 @@ def _correlated(rng, n, corr_samples):
     return out
 
 
-def _wheel_slope_deg(height_fn, contacts_Nx6x2, yaw_N, half=0.12):
-    ex, ey = np.cos(yaw_N)[:, None] * half, np.sin(yaw_N)[:, None] * half
-    cx, cy = contacts_Nx6x2[..., 0], contacts_Nx6x2[..., 1]
-    return np.rad2deg(np.arctan((height_fn(cx + ex, cy + ey) - height_fn(cx - ex, cy - ey)) / (2 * half)))
-
-
 def physics(terrain, path, cfg, rng):
     """Per path sample: pose, slip (model and drawn), odometry increments, roughness."""
     h = lambda x, y: terrain.sample(terrain.height, x, y)     # noqa: E731
@@ -45,12 +36,8 @@ def physics(terrain, path, cfg, rng):
     n = len(yaw_path)
     step = cfg.drive.path_step_m
     u, centres, contacts, _ = rover.solve_pose(h, xy, yaw_path)
-    cls_w = terrain.lookup_nearest(terrain.classes, contacts[..., 0], contacts[..., 1]).astype(np.int64)
-    theta_b = np.rad2deg(u[:, 2])[:, None]
-    theta_w = _wheel_slope_deg(h, contacts, yaw_path)
-    # half of the wheel-scale slope excess acts on each wheel (approximation)
-    s_long_model = slip.longitudinal(cls_w, theta_b + 0.5 * (theta_w - theta_b)).mean(1)
-    s_lat_model = slip.lateral(cls_w, np.rad2deg(u[:, 1])[:, None]).mean(1)
+    cls_fn = lambda x, y: terrain.lookup_nearest(terrain.classes, x, y)     # noqa: E731
+    s_long_model, s_lat_model, cls_w = slip.wheel_slip(h, cls_fn, u, contacts, yaw_path)
     smooth = max(int(round(0.3 / step)), 1)
     s_long_model = ndimage.uniform_filter1d(s_long_model, smooth, mode="nearest")
     s_lat_model = ndimage.uniform_filter1d(s_lat_model, smooth, mode="nearest")
@@ -59,7 +46,8 @@ def physics(terrain, path, cfg, rng):
     s_long = np.clip(s_long_model * mult + 0.004 * _correlated(rng, n, 0.2 * corr), 0.0, 0.9)
     s_lat = np.clip(s_lat_model * mult, 0.0, 0.5)
     # the rover yaws up-slope to hold its path against lateral slip (crab angle)
-    yaw_body = yaw_path - np.sign(u[:, 1]) * np.arcsin(s_lat)
+    crab_sign = -np.sign(u[:, 1])
+    yaw_body = yaw_path + crab_sign * np.arcsin(s_lat)
     u, centres, contacts, resid = rover.solve_pose(h, xy, yaw_body, u0=u, iters=3)
     target, _ = rover.contact_elevation(h, centres, yaw_body)
     p_true = np.concatenate([xy, u[:, :1]], 1)
@@ -73,7 +61,7 @@ def physics(terrain, path, cfg, rng):
     hard = _HARD[cls_w].mean(1)
     return dict(u=u, yaw=yaw_body, p_true=p_true, contacts=contacts, classes=cls_w, s_long_model=s_long_model,
                 s_lat_model=s_lat_model, s_long=s_long, s_lat=s_lat, ds_wo=ds_wo, dp_wo=dp_wo, rough=rough, hard=hard,
-                pose_residual_m=resid)
+                pose_residual_m=resid, yaw_path=yaw_path, crab_sign=crab_sign)
 
 
 def segments(ph, cfg, rng):
@@ -161,3 +149,22 @@ def telemetry(ph, segs, s_wo, cum_wo, cfg, rng):
     frames = dict(time=capture, position=est_frames, quaternion=fr.euler_to_quat(ph["u"][fidx, 1], ph["u"][fidx, 2], ph["yaw"][fidx]),
                   true_position=ph["p_true"][fidx], sample=fidx)
     return tel, frames, truth
+
+
+def intervals(ph, segs, tel):
+    """truth/intervals.npz: per VO interval (telemetry segment) its times, noise-free expected slip and class.
+
+    expected_slip is `slip.interval_slip` of the model slips (before the log-normal draw, without VO
+    noise) over the interval's path steps; class is the most frequent class under the six wheels.
+    """
+    step = np.linalg.norm(np.diff(ph["p_true"], axis=0), axis=1)
+    exp, cls = [], []
+    n_cls = len(classes.CLASSES)
+    for sg in segs:
+        a, b = sg["a"], sg["b"]
+        exp.append(slip.interval_slip(ph["s_long_model"][a:b], ph["s_lat_model"][a:b], ph["crab_sign"][a:b], step[a:b],
+                                      ph["yaw_path"][a:b]))
+        cls.append(int(np.bincount(ph["classes"][a:b].ravel(), minlength=n_cls).argmax()))
+    return dict(start_time=np.asarray(tel["segment_start_time"], np.float64),
+                end_time=np.asarray(tel["segment_end_time"], np.float64),
+                expected_slip=np.asarray(exp, np.float32), **{"class": np.asarray(cls, np.int32)})

@@ -10,8 +10,7 @@ sometimes accepted (a preference drawn per sol).
 import numpy as np
 from scipy import ndimage
 
-from jtrav.sim import rover
-from jtrav.sim.presets import CLASS_INDEX, CLASSES
+from jtrav.sim import classes, rover
 
 WHEEL_HAZARD_M = 0.15     # rocks protruding this much are never driven over (approximation)
 
@@ -49,8 +48,8 @@ def refine_goal(terrain, goal_xy, wheel_bad, tilt, *, radius_m=4.0):
     if i0 >= i1 or j0 >= j1:
         return goal_xy
     near_bad = ndimage.binary_dilation(wheel_bad[i0:i1, j0:j1], iterations=max(int(1.2 / terrain.cell_m), 1))
-    cls = terrain.classes[i0:i1, j0:j1]
-    ok = ~near_bad & (cls != CLASS_INDEX["ripples"]) & (cls != CLASS_INDEX["dune"]) & (tilt[i0:i1, j0:j1] < 15.0)
+    bedform = np.isin(terrain.classes[i0:i1, j0:j1], classes.index_of(("ripples", "dune")))
+    ok = ~near_bad & ~bedform & (tilt[i0:i1, j0:j1] < 15.0)
     if not ok.any():
         return goal_xy
     ii, jj = np.nonzero(ok)
@@ -83,11 +82,9 @@ def plan(terrain, start_xyyaw, goal_xy, cfg, rng, *, bounds):
     pc = cfg.planner
     wheel_bad, belly_bad = hazard_maps(terrain, wheel_margin_m=pc.wheel_margin_m, belly_limit_m=cfg.rocks.belly_limit_m)
     tilt = vehicle_tilt_deg(terrain)
-    cost_c = np.zeros(len(CLASSES))
-    cost_c[CLASS_INDEX["ripples"]] = pc.ripple_cost
-    cost_c[CLASS_INDEX["dune"]] = pc.dune_cost
+    cost_c = classes.table("planner_cost")
     sand_pref = rng.uniform(*pc.sand_cost)
-    cost_c[CLASS_INDEX["sand"]] = sand_pref
+    cost_c[classes.CLASS_INDEX["sand"]] = sand_pref
     wheels = rover.WHEELS_6x3[:, :2]
     body = _body_points()
     x0, x1, y0, y1 = bounds

@@ -9,9 +9,7 @@ import ml_collections
 
 PRESETS = ("ci", "default", "full")
 
-# Terrain classes: index -> name. The class map of truth/ stores these indices.
-CLASSES = ("bedrock", "layered_bedrock", "regolith", "gravel", "sand", "ripples", "dune", "rock")
-CLASS_INDEX = {name: i for i, name in enumerate(CLASSES)}
+from jtrav.sim.classes import CLASS_INDEX, CLASSES  # noqa: F401  (index -> name; one record per class there)
 
 # Regions: log-odds biases of each class (softmax over smooth random fields), large-scale tilt
 # (deg), low-frequency relief amplitude (m) and rock cover k (Golombek & Rapp). Regions mix the
@@ -79,7 +77,7 @@ def _base() -> ml_collections.ConfigDict:
     c.planner = ml_collections.ConfigDict(dict(
         lookahead_m=4.5, advance_m=0.5, n_arcs=15, max_curvature=0.35,
         wheel_margin_m=0.10,     # clearance kept between a wheel edge and a rock
-        ripple_cost=2.5, dune_cost=3.0, sand_cost=(0.0, 1.2),  # sand preference drawn per sol
+        sand_cost=(0.0, 1.2),   # sand preference drawn per sol (other class costs: classes.py)
         slope_cost_deg=12.0, max_tilt_deg=25.0,
     ))
     return c

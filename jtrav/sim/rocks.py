@@ -6,9 +6,7 @@ n(D) = k q exp(-q D) / (pi D^2 / 4).
 
 import numpy as np
 
-# Rock cover relative to the region's k, by terrain class: rocks lie on bedrock and gravel plains,
-# rarely on the sand of ripples and dunes (approximation).
-AFFINITY = dict(bedrock=1.2, layered_bedrock=1.0, regolith=0.9, gravel=1.4, sand=0.25, ripples=0.1, dune=0.05)
+from jtrav.sim import classes
 
 
 def golombek_q(k):
@@ -50,7 +48,7 @@ def sample_rocks(rng, class_map, class_names, origin_xy, cell_m, region_k, *, d_
     """Rock centres, sizes and shapes per terrain class of `class_map` (indices into class_names)."""
     rows = []
     for ci, name in enumerate(class_names):
-        k = region_k * AFFINITY.get(name, 0.0)
+        k = region_k * classes.get(name).rock_affinity      # rocks lie on bedrock and gravel, rarely on sand
         cells = np.flatnonzero(class_map.ravel() == ci)
         if k <= 0 or cells.size == 0:
             continue

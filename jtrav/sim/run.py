@@ -14,6 +14,7 @@ import time
 import numpy as np
 from tqdm import tqdm
 
+from input_pipeline import splits
 from jtrav.sim import camera, realism, render, world
 from jtrav.sim.presets import get_config
 
@@ -27,18 +28,21 @@ def resolve_config(preset, sols=None):
     return cfg
 
 
-def assign_sols(cfg, seed):
-    """(index, name, region, split) per sol: regions in turn; splits by sol, a seeded permutation."""
+def assign_sols(cfg, seed, *, holdout_region=None):
+    """(index, name, region, split) per sol: regions in turn; splits by `input_pipeline.splits` (whole sols,
+    stratified by region, or `holdout_region` all test), written with the manifest's words."""
     n = int(cfg.n_sols)
+    names = [world.sol_name(i) for i in range(n)]
     regions = [cfg.regions[i % len(cfg.regions)] for i in range(n)]
-    splits = [None] * n
+    if holdout_region is not None and holdout_region not in cfg.regions:
+        raise ValueError(f"--holdout-region {holdout_region!r} is not a region of preset {cfg.preset!r}: {list(cfg.regions)}")
     if cfg.splits and n >= 3:
-        n_cal = max(1, int(round(cfg.splits["calibration"] * n)))
-        n_test = max(1, int(round(cfg.splits["test"] * n)))
-        order = np.random.default_rng(np.random.SeedSequence([int(seed), 7919])).permutation(n)
-        for rank, i in enumerate(order):
-            splits[i] = "calibration" if rank < n_cal else "test" if rank < n_cal + n_test else "train"
-    return [(i, world.sol_name(i), regions[i], splits[i]) for i in range(n)]
+        got = splits.assign_splits([dict(name=a, region=r, split=None) for a, r in zip(names, regions)], seed=int(seed),
+                                   holdout_region=holdout_region, fractions=dict(cfg.splits))
+        split_of = [splits.MANIFEST_NAME[got[a]] for a in names]
+    else:
+        split_of = [None] * n
+    return [(i, names[i], regions[i], split_of[i]) for i in range(n)]
 
 
 def _one(args):
@@ -49,26 +53,30 @@ def _one(args):
     return index, stats, time.perf_counter() - t0
 
 
-def _identity(cfg, seed):
+def _identity(cfg, seed, holdout_region):
     return dict(format=world.FORMAT, format_version=world.FORMAT_VERSION, preset=cfg.preset, seed=int(seed),
-                config=json.loads(json.dumps(cfg.to_dict())))
+                holdout_region=holdout_region, config=json.loads(json.dumps(cfg.to_dict())))
 
 
-def simulate(out, preset="default", seed=0, sols=None, workers=1, *, progress=True):
-    """Simulate a world into `out`; returns dict(manifest, realism, seconds, simulated, reused)."""
+def simulate(out, preset="default", seed=0, sols=None, workers=1, *, holdout_region=None, progress=True):
+    """Simulate a world into `out`; returns dict(manifest, realism, seconds, simulated, reused).
+
+    `holdout_region`: every sol of that region is test (domain-shift evaluation); the others train/calib.
+    """
     cfg = resolve_config(preset, sols)
     out = pathlib.Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    ident = _identity(cfg, seed)
+    plan = assign_sols(cfg, seed, holdout_region=holdout_region)
+    ident = _identity(cfg, seed, holdout_region)
     id_path = out / "simulation.json"
     if id_path.exists():
         old = json.loads(id_path.read_text())
         if old != json.loads(json.dumps(ident)):
             raise ValueError(f"{out} holds another world (simulation.json: preset {old.get('preset')!r}, seed "
-                             f"{old.get('seed')!r}, {old.get('config', {}).get('n_sols')} sols); use another --out")
+                             f"{old.get('seed')!r}, {old.get('config', {}).get('n_sols')} sols, holdout region {old.get('holdout_region')!r}); "
+                             f"use another --out")
     else:
         world.files.write_json(id_path, ident)
-    plan = assign_sols(cfg, seed)
     stats = {i: world.load_done(out, i) for i, *_ in plan}
     todo = [(str(out), preset, sols, int(seed), i, region, split) for i, _, region, split in plan if stats[i] is None]
     t0 = time.perf_counter()

@@ -11,13 +11,10 @@ import numpy as np
 import scipy.fft
 from scipy import ndimage
 
+from jtrav.sim import classes as classlib
 from jtrav.sim import rocks as rocklib
-from jtrav.sim.presets import CLASSES, CLASS_INDEX, REGIONS
-
-# Per-class mean albedo and spread (MARS_FACTS: 0.1-0.3 in visible light, unverified). The
-# distributions overlap on purpose: sand can look like regolith, bedrock like gravel.
-ALBEDO = dict(bedrock=(0.21, 0.03), layered_bedrock=(0.22, 0.035), regolith=(0.19, 0.025), gravel=(0.18, 0.03),
-              sand=(0.17, 0.025), ripples=(0.175, 0.025), dune=(0.165, 0.025), rock=(0.19, 0.04))
+from jtrav.sim.grid import bilinear, reflect_coord, reflect_index  # noqa: F401  (re-exported)
+from jtrav.sim.presets import REGIONS
 
 
 # ---------------------------------------------------------------- random fields (FFT synthesis, float32)
@@ -81,7 +78,7 @@ class Terrain:
     origin_xy: tuple          # SITE (x, y) of the centre of cell (0, 0)
     cell_m: float
     height: np.ndarray        # nx x ny float32, elevation up
-    classes: np.ndarray       # nx x ny uint8, index into CLASSES
+    classes: np.ndarray       # nx x ny uint8, index into classes.CLASSES
     albedo: np.ndarray        # nx x ny float32
     rocks: dict               # arrays per rock (see rocks.sample_rocks) + 'protrusion'
     rock_id: np.ndarray       # nx x ny int32, -1 where no rock
@@ -106,33 +103,6 @@ class Terrain:
         return field[i, j]
 
 
-def reflect_index(i, n):
-    """Mirror integer indices into [0, n): ... 2 1 0 1 2 ... n-2 n-1 n-2 ..."""
-    if n == 1:
-        return np.zeros_like(i)
-    period = 2 * (n - 1)
-    i = np.mod(i, period)
-    return np.where(i < n, i, period - i)
-
-
-def reflect_coord(u, n):
-    """Mirror continuous coordinates into [0, n - 1]."""
-    period = 2.0 * (n - 1)
-    u = np.mod(u, period)
-    return (n - 1) - np.abs(u - (n - 1))
-
-
-def bilinear(field, u, v):
-    nx, ny = field.shape
-    u = reflect_coord(np.asarray(u, np.float64), nx)
-    v = reflect_coord(np.asarray(v, np.float64), ny)
-    i = np.minimum(np.floor(u).astype(np.int64), nx - 2)
-    j = np.minimum(np.floor(v).astype(np.int64), ny - 2)
-    fu, fv = u - i, v - j
-    f00, f01, f10, f11 = field[i, j], field[i, j + 1], field[i + 1, j], field[i + 1, j + 1]
-    return (f00 * (1 - fu) + f10 * fu) * (1 - fv) + (f01 * (1 - fu) + f11 * fu) * fv
-
-
 def _ripple_profile(phase, lee_frac):
     """Asymmetric ripple cross-section in [0, 1]: a gentle stoss side, a steep lee side (C1)."""
     f = np.mod(phase, 1.0)
@@ -140,6 +110,12 @@ def _ripple_profile(phase, lee_frac):
     up = 0.5 - 0.5 * np.cos(np.pi * np.minimum(f, stoss) / stoss)
     down = 0.5 + 0.5 * np.cos(np.pi * (f - stoss) / lee_frac)
     return np.where(f < stoss, up, down).astype(np.float32)
+
+
+def _weight_of(w_c, names, recipe):
+    """Summed mixture weight of the classes whose micro-geometry is `recipe` (zeros if none)."""
+    rows = [i for i, n in enumerate(names) if classlib.get(n).micro == recipe]
+    return w_c[rows].sum(0) if rows else np.zeros(w_c.shape[1:], np.float32)
 
 
 def make_terrain(rng, cfg, region, bounds, *, clear_xy=(0.0, 0.0), clear_r=2.5):
@@ -167,13 +143,16 @@ def make_terrain(rng, cfg, region, bounds, *, clear_xy=(0.0, 0.0), clear_r=2.5):
     # class weights: region log-odds + smooth random fields; sand gathers in lows, bedrock crops
     # out on highs (relief normalised by its amplitude)
     lows = -relief_c / max(reg["relief_m"], 1e-6)
-    names = CLASSES[:-1]
+    names = classlib.BLENDED
+    if set(reg["bias"]) != set(names):
+        raise ValueError(f"region {region!r}: bias classes {sorted(reg['bias'])} differ from the blended classes {sorted(names)}")
     score_c = []
     for name in names:
+        rec = classlib.get(name)
         s = reg["bias"][name] + 1.1 * coarse(rng.uniform(3.0, 6.0))
-        if name in ("sand", "ripples", "dune"):
+        if rec.sandy:
             s = s + 0.6 * lows
-        elif name in ("bedrock", "layered_bedrock"):
+        elif rec.outcrop:
             s = s - 0.6 * lows
         score_c.append(s)
     score_c = np.stack(score_c)
@@ -186,7 +165,7 @@ def make_terrain(rng, cfg, region, bounds, *, clear_xy=(0.0, 0.0), clear_r=2.5):
     tex = fine(0.03, 0.5, beta=1.0)
     crack = gaussian_field(rng, shape, cell, 0.6)
     layer_t = rng.uniform(0.05, 0.14)
-    outcrop = upsample(smooth(w_c[ci["layered_bedrock"]], 1.5 / cfg.grid.coarse_m), shape) * rng.uniform(0.2, 0.5)
+    outcrop = upsample(smooth(_weight_of(w_c, names, "terraced"), 1.5 / cfg.grid.coarse_m), shape) * rng.uniform(0.2, 0.5)
     u = (large + outcrop) / layer_t + 0.3 * upsample(coarse(1.5), shape)
     peb = (rng.random(shape, dtype=np.float32) < 25.0 * cell * cell).astype(np.float32)     # ~25 pebbles per m^2
     peb *= rng.uniform(0.006, 0.025, shape).astype(np.float32)
@@ -202,27 +181,31 @@ def make_terrain(rng, cfg, region, bounds, *, clear_xy=(0.0, 0.0), clear_r=2.5):
     del phase
     ripple = r_height * np.clip(1 + 0.25 * upsample(coarse(3.0), shape), 0.4, 1.6) * profile
     dune_h = rng.uniform(*reg["dune_height_m"])
-    mound = upsample(smooth(w_c[ci["dune"]], 1.2 / cfg.grid.coarse_m), shape) * dune_h
+    mound = upsample(smooth(_weight_of(w_c, names, "dune"), 1.2 / cfg.grid.coarse_m), shape) * dune_h
     dust = rng.normal(0, 0.015)
     albedo_var = {name: coarse(2.0) for name in names}
 
+    def terraced():
+        frac = u - np.floor(u)
+        riser = np.clip((frac - 0.75) / 0.25, 0, 1)
+        return layer_t * (np.floor(u) + riser * riser * (3 - 2 * riser) - u) + outcrop + 0.004 * rough
+
+    # micro-geometry recipes (classes.py names one per class), added with the class weight
+    recipes = dict(
+        cracked=lambda: 0.004 * rough - 0.015 * np.clip(1 - np.abs(crack) / 0.06, 0, None),   # polygonal cracks
+        terraced=terraced,
+        rough=lambda: 0.009 * rough,
+        pebbly=lambda: 0.007 * rough + pebbles,
+        smooth=lambda: 0.003 * smooth(rough, 0.05 / cell),
+        rippled=lambda: ripple + 0.002 * rough,
+        dune=lambda: 0.4 * ripple + 0.002 * rough,
+    )
+
     def micro(name):
-        """Micro-geometry of a class (added with the class weight)."""
-        if name == "bedrock":
-            return 0.004 * rough - 0.015 * np.clip(1 - np.abs(crack) / 0.06, 0, None)   # polygonal cracks
-        if name == "layered_bedrock":
-            frac = u - np.floor(u)
-            riser = np.clip((frac - 0.75) / 0.25, 0, 1)
-            return layer_t * (np.floor(u) + riser * riser * (3 - 2 * riser) - u) + outcrop + 0.004 * rough
-        if name == "regolith":
-            return 0.009 * rough
-        if name == "gravel":
-            return 0.007 * rough + pebbles
-        if name == "sand":
-            return 0.003 * smooth(rough, 0.05 / cell)
-        if name == "ripples":
-            return ripple + 0.002 * rough
-        return 0.4 * ripple + 0.002 * rough                                            # dune
+        recipe = classlib.get(name).micro
+        if recipe not in recipes:
+            raise KeyError(f"terrain class {name!r}: unknown micro-geometry {recipe!r}; recipes are {sorted(recipes)}")
+        return recipes[recipe]()
 
     # one class at a time, so a single full-resolution weight map is held (the full preset's maps
     # have tens of millions of cells)
@@ -239,15 +222,16 @@ def make_terrain(rng, cfg, region, bounds, *, clear_xy=(0.0, 0.0), clear_r=2.5):
         classes[better] = ci[name]
         np.maximum(best, w, out=best)
         height += w * micro(name)
-        mean, sd = ALBEDO[name]
+        mean, sd = classlib.get(name).albedo
         a_coarse += w_c[ci[name]] * (mean + dust + 0.7 * sd * albedo_var[name])
         sd_coarse += w_c[ci[name]] * sd
         # albedo: dust on ripple crests, bands in layered bedrock, bright and dark pebbles
-        if name in ("ripples", "dune"):
-            albedo += w * (0.02 if name == "ripples" else 0.01) * profile
-        elif name == "layered_bedrock":
+        recipe = classlib.get(name).micro
+        if recipe in ("rippled", "dune"):
+            albedo += w * (0.02 if recipe == "rippled" else 0.01) * profile
+        elif recipe == "terraced":
             albedo += w * 0.025 * np.sin(np.floor(u) * 2.399)                           # one albedo per layer
-        elif name == "gravel":
+        elif recipe == "pebbly":
             albedo += w * 2.0 * pebbles
         del w, better
     height = height.astype(np.float32)
@@ -260,7 +244,7 @@ def make_terrain(rng, cfg, region, bounds, *, clear_xy=(0.0, 0.0), clear_r=2.5):
     rocks = {k: v[keep] for k, v in rocks.items()}
     rock_id, rocks["protrusion"], rocks["ground"] = rocklib.stamp_rocks(height, (x0, y0), cell, rocks)
     on_rock = rock_id >= 0
-    classes[on_rock] = CLASS_INDEX["rock"]
+    classes[on_rock] = classlib.CLASS_INDEX["rock"]
     if on_rock.any():
         albedo[on_rock] = rocks["albedo"][rock_id[on_rock]] + 0.03 * tex[on_rock]
     albedo = np.clip(albedo, 0.05, 0.45).astype(np.float32)

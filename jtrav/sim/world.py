@@ -115,6 +115,7 @@ def simulate_sol(out_dir, cfg, seed, index, region, split):
     sun_cols = ("frame", "time", "ltst_hours", "elevation_deg", "azimuth_deg", "x", "y", "z")
     files.write_csv(out / "truth" / "sun.csv", {c: [r[j] for r in sun_rows] for j, c in enumerate(sun_cols)})
     files.write_npz(out / "truth" / "trajectory.npz", {k: np.asarray(v) for k, v in truth_tr.items()})
+    files.write_npz(out / "truth" / "intervals.npz", drive.intervals(ph, segs, tel))
     files.write_json(out / "truth" / "config.json", dict(
         seed=int(seed), sol_index=int(index), preset=cfg.preset, config=cfg.to_dict(), region=region,
         region_params=REGIONS[region], terrain_params=terr.params, classes=list(CLASSES), geometry=geo,

@@ -2,11 +2,15 @@
 `--config.KEY=VALUE` overrides (the big_vision / ml_collections command-line forms)."""
 
 import ast
+import difflib
 import importlib.util
 import json
+import math
 import pathlib
 
 import ml_collections
+
+from jtrav.errors import ConfigError, ConfigFileError, ConfigKeyError
 
 
 def load_config(spec: str) -> ml_collections.ConfigDict:
@@ -14,75 +18,142 @@ def load_config(spec: str) -> ml_collections.ConfigDict:
     path, _, arg = str(spec).partition(":")
     file = pathlib.Path(path)
     if not file.is_file():
-        raise FileNotFoundError(f"--config: no config file {file}")
+        raise ConfigFileError(f"--config {spec}: no config file {file}")
     module_spec = importlib.util.spec_from_file_location(f"jtrav_config_{file.stem}", file)
     module = importlib.util.module_from_spec(module_spec)
     module_spec.loader.exec_module(module)
     if not hasattr(module, "get_config"):
-        raise ValueError(f"{file}: a config file must define get_config(arg=None)")
-    config = module.get_config(arg or None)
+        raise ConfigError(f"--config {spec}: {file} must define get_config(arg=None)")
+    try:
+        config = module.get_config(arg or None)
+    except ValueError as e:  # the config's own word on a bad :ARG
+        raise ConfigError(f"--config {spec}: {e}") from e
     if not isinstance(config, ml_collections.ConfigDict):
-        raise ValueError(f"{file}: get_config must return an ml_collections.ConfigDict")
+        raise ConfigError(f"--config {spec}: get_config must return an ml_collections.ConfigDict")
     config.lock()
     return config
 
 
-def _parse_value(text: str, current):
-    """A command-line string as the type of the field it replaces."""
-    if isinstance(current, bool):
-        low = text.lower()
-        if low in ("true", "1", "yes"):
-            return True
-        if low in ("false", "0", "no"):
-            return False
-        raise ValueError(f"expected a boolean, got {text!r}")
-    if isinstance(current, str) or current is None and not _looks_literal(text):
+_BOOLS = {"true": True, "1": True, "yes": True, "false": False, "0": False, "no": False}
+
+
+def _kind(t) -> str:
+    return {bool: "a boolean (true/false)", int: "an int", float: "a float", str: "a string",
+            tuple: "a tuple", list: "a list"}.get(t, f"a {t.__name__}")
+
+
+def _scalar(text: str, t):
+    """`text` as the scalar type t, or ValueError('expected ..., got ...')."""
+    if t is bool:
+        if text.strip().lower() in _BOOLS:
+            return _BOOLS[text.strip().lower()]
+    elif t is int:
+        try:
+            return int(text)
+        except ValueError:
+            pass
+    elif t is float:
+        try:
+            value = float(text)
+        except ValueError:
+            value = math.nan
+        if not math.isnan(value):  # NaN is never a setting; inf may be (a disabled limit)
+            return value
+    elif t is str:
         return text
-    value = ast.literal_eval(text)
-    if isinstance(current, float) and isinstance(value, int):
-        value = float(value)
-    if isinstance(current, tuple) and isinstance(value, list):
-        value = tuple(value)
+    raise ValueError(f"expected {_kind(t)}, got {text!r}")
+
+
+def _sequence(text: str, current):
+    """A tuple/list field: a Python literal such as (1, 2) or [0.1, 0.5]; elements keep the field's
+    element type when all of its current elements share one (ints widen to floats)."""
+    kind = type(current)
+    (elem,) = {type(x) for x in current} if len({type(x) for x in current}) == 1 else {None}
+    example = f"{_kind(kind)} such as {tuple(current) if kind is tuple else list(current)!r}"
+    try:
+        value = ast.literal_eval(text)
+    except (ValueError, SyntaxError, TypeError, MemoryError, RecursionError):
+        value = [v.strip() for v in text.split(",")] if elem is str else None
+    if not isinstance(value, (tuple, list)):
+        raise ValueError(f"expected {example}, got {text!r}")
+    if elem in (bool, int, float, str):
+        out = []
+        for x in value:
+            if elem is float and isinstance(x, int) and not isinstance(x, bool):
+                x = float(x)
+            if type(x) is not elem:
+                raise ValueError(f"expected {example} ({elem.__name__} elements), got {text!r}")
+            out.append(x)
+        value = out
+    return kind(value)
+
+
+def _parse_value(text: str, current):
+    """A command-line string as the type of the field it replaces; ValueError('expected T, got ...')."""
+    if isinstance(current, (ml_collections.ConfigDict, dict)):
+        raise ValueError(f"this is a group of fields ({', '.join(sorted(current))}), not a value: "
+                         "set one of them, e.g. --config.KEY.FIELD=VALUE")
+    if isinstance(current, (bool, int, float, str)):
+        return _scalar(text, type(current))
+    if isinstance(current, (tuple, list)):
+        return _sequence(text, current)
+    if current is None:  # no type to go by: a Python literal when it reads as one, else the string
+        try:
+            return ast.literal_eval(text)
+        except (ValueError, SyntaxError, TypeError, MemoryError, RecursionError):
+            return text
+    try:
+        value = ast.literal_eval(text)
+    except (ValueError, SyntaxError, TypeError, MemoryError, RecursionError):
+        value = None
+    if not isinstance(value, type(current)):
+        raise ValueError(f"expected {_kind(type(current))}, got {text!r}")
     return value
 
 
-def _looks_literal(text):
-    try:
-        ast.literal_eval(text)
-        return True
-    except (ValueError, SyntaxError):
-        return False
+def _unknown(key: str, name: str, node) -> ConfigKeyError:
+    fields = sorted(node)
+    close = difflib.get_close_matches(name, fields, n=1)
+    hint = f"did you mean {close[0]!r}?" if close else f"its fields: {', '.join(fields)}"
+    return ConfigKeyError(f"--config.{key}: the config has no field {name!r} ({hint})")
 
 
 def apply_overrides(config: ml_collections.ConfigDict, overrides: list[str]) -> ml_collections.ConfigDict:
-    """Apply ['--config.a.b=VALUE', '--config.c', 'VALUE', ...]; unknown keys raise KeyError."""
+    """Apply ['--config.a.b=VALUE', '--config.c', 'VALUE', ...]. Unknown keys raise ConfigKeyError (a
+    KeyError), values that do not read as the field's type ConfigError (a ValueError) naming the key,
+    the value and the type expected."""
     items, i = [], 0
     while i < len(overrides):
         arg = overrides[i]
         if not arg.startswith("--config."):
-            raise ValueError(f"unrecognised argument {arg!r} (overrides look like --config.KEY=VALUE)")
+            raise ConfigError(f"unrecognised argument {arg!r} (overrides look like --config.KEY=VALUE)")
         if "=" in arg:
             key, value = arg[len("--config."):].split("=", 1)
         elif i + 1 < len(overrides):
             key, value = arg[len("--config."):], overrides[i + 1]
             i += 1
         else:
-            raise ValueError(f"{arg}: missing value")
+            raise ConfigError(f"{arg}: missing value (--config.KEY=VALUE)")
         items.append((key, value))
         i += 1
     for key, value in items:
         *parents, leaf = key.split(".")
-        node = config
+        node, path = config, []
         for p in parents:
+            if not isinstance(node, ml_collections.ConfigDict):
+                raise ConfigKeyError(f"--config.{key}: {'.'.join(path)} is a value, not a group of fields")
             if p not in node:
-                raise KeyError(f"--config.{key}: the config has no field {p!r}")
+                raise _unknown(key, p, node)
             node = node[p]
+            path.append(p)
+        if not isinstance(node, ml_collections.ConfigDict):
+            raise ConfigKeyError(f"--config.{key}: {'.'.join(path)} is a value, not a group of fields")
         if leaf not in node:
-            raise KeyError(f"--config.{key}: the config has no field {leaf!r}")
+            raise _unknown(key, leaf, node)
         try:
             node[leaf] = _parse_value(value, node[leaf])
-        except (ValueError, SyntaxError, TypeError) as e:
-            raise ValueError(f"--config.{key}={value}: {e}") from e
+        except (ValueError, TypeError) as e:
+            raise ConfigError(f"--config.{key}={value}: {e}") from e
     return config
 
 

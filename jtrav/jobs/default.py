@@ -10,6 +10,9 @@ import pathlib
 import sys
 import time
 
+from jtrav.errors import UsageError
+from jtrav.sim.presets import PRESETS
+
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 
 
@@ -21,7 +24,7 @@ def parser() -> argparse.ArgumentParser:
                     "metrics table. Every step is cached or resumed: a rerun redoes only what is missing. "
                     "`python launch.py` with no arguments runs this with the defaults below.",
         epilog="Config overrides (--config.KEY=VALUE) after the flags go to the training config.")
-    p.add_argument("--preset", default="default", help="world preset of `simulate` (default: default)")
+    p.add_argument("--preset", choices=PRESETS, default="default", help="world preset of `simulate` (default: default)")
     p.add_argument("--seed", type=int, default=0, help="world seed (default 0)")
     p.add_argument("--data", default=None, help="world folder (default: data/<preset> in the repository)")
     p.add_argument("--workdir", default=None, help="run folder (default: runs/<preset> in the repository)")
@@ -37,6 +40,11 @@ def parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str]) -> int:
     args, overrides = parser().parse_known_args(argv)
+    if args.workers < 1:
+        raise UsageError(f"--workers {args.workers}: expected an int >= 1")
+    if any(v <= 0 or v % 14 for v in args.image_size):
+        raise UsageError(f"--image-size {args.image_size[0]} {args.image_size[1]}: expected two positive "
+                         "multiples of 14 (the encoder's patch size)")
     data = pathlib.Path(args.data) if args.data else ROOT / "data" / args.preset
     workdir = pathlib.Path(args.workdir) if args.workdir else ROOT / "runs" / args.preset
     features = data / "features"

@@ -3,6 +3,7 @@
 import argparse
 
 from input_pipeline import hazards, labels, masks
+from jtrav.errors import UsageError, existing_dir, existing_path
 
 
 def build_features(data, out, *, encoder="texture", weights=None, image_size=None, **kwargs) -> dict:
@@ -44,8 +45,20 @@ def parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str]) -> int:
     args = parser().parse_args(argv)
+    # Bad flags stop here, before anything is written (launch.py prints a UsageError as one line).
+    existing_dir("--data", args.data)
     if args.workers < 1:
-        raise SystemExit("features: --workers must be >= 1")
+        raise UsageError(f"--workers {args.workers}: expected an int >= 1")
+    if args.weights is not None:
+        if args.encoder == "texture":
+            raise UsageError("--weights: the texture encoder takes no weights (--encoder dinov2 does)")
+        existing_path("--weights", args.weights)
+    elif args.encoder == "dinov2":
+        raise UsageError("--encoder dinov2 needs --weights PATH: a local .pth, .safetensors or save_pretrained "
+                         "folder (nothing is downloaded)")
+    if args.image_size is not None and any(v <= 0 or v % 14 for v in args.image_size):
+        raise UsageError(f"--image-size {args.image_size[0]} {args.image_size[1]}: expected two positive "
+                         "multiples of 14 (the encoders' patch size)")
     build_features(args.data, args.out, encoder=args.encoder, weights=args.weights, image_size=args.image_size,
                    workers=args.workers, split_seed=args.split_seed, seed=args.seed, progress=not args.no_progress,
                    track_length_m=args.track_length, until_next_image=args.until_next_image,

@@ -1,0 +1,43 @@
+"""Errors that mean "the input is wrong", not "the code is wrong".
+
+`launch.py` prints these as one line, `launch.py JOB: message`, and exits non-zero; everything else
+keeps its traceback, so a genuine bug never hides behind a one-liner. `JTRAV_DEBUG=1` shows the
+traceback of these too. A job converts bad input into one of these at its boundary (flags checked
+before any work starts) rather than letting a ValueError escape from deep inside the library.
+"""
+
+import pathlib
+
+
+class UsageError(Exception):
+    """A flag, a value or a named path on the command line is wrong (launch.py exits 2)."""
+
+
+class ConfigError(UsageError, ValueError):
+    """A config file or a `--config.KEY=VALUE` override is wrong (message: the key, the value, the type)."""
+
+
+class ConfigKeyError(ConfigError, KeyError):
+    """An override names a key the config does not have."""
+
+    __str__ = Exception.__str__  # KeyError's own str() would wrap the message in quotes
+
+
+class ConfigFileError(ConfigError, FileNotFoundError):
+    """The config file named by --config does not exist."""
+
+
+def existing_dir(flag: str, value) -> pathlib.Path:
+    """The folder a flag names, or UsageError saying that it is missing."""
+    path = pathlib.Path(value)
+    if not path.is_dir():
+        raise UsageError(f"{flag} {value}: {'not a folder' if path.exists() else 'no such folder'}")
+    return path
+
+
+def existing_path(flag: str, value) -> pathlib.Path:
+    """The file or folder a flag names, or UsageError saying that it is missing."""
+    path = pathlib.Path(value)
+    if not path.exists():
+        raise UsageError(f"{flag} {value}: no such file or folder")
+    return path

@@ -43,6 +43,12 @@ class Settings:
     seed: int = 0
     track_length_m: float = labels.TRACK_LENGTH_M
     until_next_image: bool = False
+    wheels: str = "front"    # labels.WHEEL_SETS: "front" (the paper) or "six"
+    stereo_min_range_m: float = 1.5   # input_pipeline.stereo.stereo_range
+    stereo_max_range_m: float = 40.0
+    stereo_lr_max_diff_px: float | None = 1.0
+    stereo_block_size: int | None = None  # None: the stereo module's choice for the image width
+    label_version: int = 2   # 2: stereo range, VO-interval segments, refs (1: truth range, 1 m cuts)
     wheel_width_m: float = labels.WHEEL_WIDTH_M
     range_abs_tol_m: float = labels.RANGE_ABS_TOL_M
     range_rel_tol: float = labels.RANGE_REL_TOL
@@ -72,19 +78,109 @@ def _subsample(n: int, k: int, rng) -> np.ndarray:
     return hazards.sample_rows(n, k, rng)
 
 
+def image_bits(sol, image) -> int:
+    """Bit depth of a sol's images: sol.json `image_bits`, else 8 for uint8 and 12 for uint16."""
+    bits = None
+    try:
+        bits = sol.info.get("image_bits")
+    except ValueError:  # no sol.json (a minimal conversion): go by the image
+        pass
+    if bits is None:
+        bits = 8 if image.dtype == np.uint8 else 12
+    if int(bits) not in (8, 10, 12, 14, 16):
+        raise ValueError(f"{sol.path / 'sol.json'}: field 'image_bits' is {bits!r}, expected 8, 10, 12, 14 or 16")
+    return int(bits)
+
+
+def stereo_range(fr, left_HxW, settings: "Settings", bits: int) -> np.ndarray:
+    """The range every label reads: stereo from the frame's left/right pair (input_pipeline/stereo.py)."""
+    from input_pipeline import stereo
+
+    opts = {} if settings.stereo_block_size is None else {"block_size": int(settings.stereo_block_size)}
+    return stereo.stereo_range(left_HxW, fr.load_right(), fr.left_model, fr.right_model, bits=bits,
+                               min_range_m=settings.stereo_min_range_m, max_range_m=settings.stereo_max_range_m,
+                               lr_max_diff_px=settings.stereo_lr_max_diff_px, **opts)
+
+
+def truth_range(sol, fr) -> np.ndarray | None:
+    """The ray-cast truth range of a synthetic frame, for evaluation and reports only (None without it)."""
+    if sol.truth is None or fr.range is None or not pathlib.Path(fr.range).is_file():
+        return None
+    return fr.load_range()
+
+
+def truth_points(model, range_HxW, uv_Nx2, pose) -> np.ndarray:
+    """SITE points of pixels by a range image (NaN rows where it is invalid)."""
+    uv = np.asarray(uv_Nx2, np.int64).reshape(-1, 2)
+    if len(uv) == 0:
+        return np.zeros((0, 3))
+    r = range_HxW[uv[:, 1], uv[:, 0]].astype(np.float64)
+    out = np.full((len(uv), 3), np.nan)
+    ok = r > 0  # False for NaN too
+    if ok.any():
+        origin, direction = model.unproject(uv[ok].astype(np.float64))
+        P = origin + r[ok, None] * direction
+        good = np.all(np.isfinite(P), axis=1)
+        idx = np.flatnonzero(ok)[good]
+        out[idx] = pose.apply(P[good])
+    return out
+
+
+def truth_class(truth, model, truth_HxW, uv_Nx2, pose) -> np.ndarray:
+    """Truth terrain class at each pixel's ground point (-1: no truth, or no truth range there)."""
+    n = len(uv_Nx2)
+    if truth is None or truth_HxW is None or n == 0:
+        return np.full(n, -1.0, np.float32)
+    P = truth_points(model, truth_HxW, uv_Nx2, pose)
+    c = truth.class_at(P[:, 0], P[:, 1])
+    return np.where(np.isfinite(c), c, -1.0).astype(np.float32)
+
+
+def image_stats(image, bits: int) -> tuple[np.ndarray, np.ndarray]:
+    """(brightness_HxW: 5 x 5 mean of the image in [0, 1], contrast_HxW: 9 x 9 local standard deviation)."""
+    from scipy import ndimage
+
+    x = image.astype(np.float64) / float(2 ** bits - 1)
+    bright = ndimage.uniform_filter(x, 5, mode="reflect")
+    m, m2 = ndimage.uniform_filter(x, 9, mode="reflect"), ndimage.uniform_filter(x * x, 9, mode="reflect")
+    return bright.astype(np.float32), np.sqrt(np.maximum(m2 - m * m, 0.0)).astype(np.float32)
+
+
+def ref_rows(uv_Nx2, stereo_HxW, bright_HxW, contrast_HxW, cls_N) -> np.ndarray:
+    """N x 4 rows of `records.REF_COLUMNS` for pixels uv."""
+    uv = np.asarray(uv_Nx2, np.int64).reshape(-1, 2)
+    y, x = uv[:, 1], uv[:, 0]
+    return np.stack([stereo_HxW[y, x], bright_HxW[y, x], contrast_HxW[y, x],
+                     np.asarray(cls_N, np.float32)], axis=1).astype(np.float32).reshape(-1, len(records.REF_COLUMNS))
+
+
 def dense_truth(truth, model, range_HxW, pose, *, n: int, rng) -> tuple[np.ndarray, np.ndarray]:
-    """Up to n visible terrain pixels (valid range) and the truth expected slip at their SITE x, y."""
+    """Up to n visible terrain pixels (valid truth range) and the slip the rover would feel there.
+
+    With `jtrav.sim.slip.vehicle_slip_toward` (worlds with it): the noise-free slip of the rover
+    standing on the point heading from its position at the image toward it (vehicle scale, six
+    wheels). Otherwise the truth grid's static `expected_slip` (straight up the local slope)."""
     ys, xs = np.nonzero(np.isfinite(range_HxW) & (range_HxW > 0))
     if len(xs) == 0:
         return np.zeros((0, 2), np.float32), np.zeros(0, np.float32)
     pick = _subsample(len(xs), n, rng)
     uv = np.stack([xs[pick], ys[pick]], axis=1).astype(np.float64)
-    origin, direction = model.unproject(uv)
-    P = origin + range_HxW[ys[pick], xs[pick]].astype(np.float64)[:, None] * direction
-    site = pose.apply(P)
-    slip = truth_slip_at(truth, site[:, 0], site[:, 1])
+    site = truth_points(model, range_HxW, uv, pose)
+    toward = _vehicle_slip_toward()
+    if toward is not None:
+        slip = toward(truth, site[:, :2], np.asarray(pose.position, np.float64)[:2])
+    else:
+        slip = truth_slip_at(truth, site[:, 0], site[:, 1])
     ok = np.isfinite(slip)
     return uv[ok].astype(np.float32), np.clip(slip[ok], 0, 1).astype(np.float32)
+
+
+def _vehicle_slip_toward():
+    try:
+        from jtrav.sim.slip import vehicle_slip_toward
+    except ImportError:
+        return None
+    return vehicle_slip_toward
 
 
 def truth_slip_at(truth, x, y) -> np.ndarray:
@@ -94,27 +190,151 @@ def truth_slip_at(truth, x, y) -> np.ndarray:
     return m2020.truth_lookup(truth, "expected_slip", x, y)
 
 
-def frame_labels(sol, k: int, segs: segments.Segments, settings: Settings, sol_index: int) -> dict | None:
-    """Labels of frame k of a sol (everything but the features), or None if no track pixel is visible."""
+def interval_true_slip(truth, num: int) -> np.ndarray:
+    """Noise-free expected slip of each VO interval from truth/intervals.npz (NaN without it)."""
+    iv = getattr(truth, "intervals", None) if truth is not None else None
+    if iv is None:
+        return np.full(num, np.nan, np.float32)
+    e = np.asarray(iv["expected_slip"], np.float32)
+    if e.shape != (num,):
+        raise ValueError(f"{truth.path / 'intervals.npz'}: field 'expected_slip' has {e.shape[0]} rows, "
+                         f"the telemetry has {num} intervals")
+    return e
+
+
+# --- reports against truth (evaluation only; never feed a label) -------------------------------------
+ERR_EDGES = np.geomspace(1e-4, 1e2, 241)  # ~6% wide bins: medians to ~3%
+
+
+def quality_acc(stereo_HxW, truth_HxW) -> dict:
+    """Stereo-vs-truth counts per truth range band (`input_pipeline.stereo.BANDS_M`) of one image:
+    pixels with truth, with a stereo range too, and histograms (`ERR_EDGES`) of the absolute and
+    relative errors; `merge_acc` adds images up, `quality_rows` turns the sum into a table."""
+    from input_pipeline import stereo
+
+    bands = stereo.BANDS_M
+    E = len(ERR_EDGES) + 1
+    acc = {"n_truth": np.zeros(len(bands), np.int64), "n_valid": np.zeros(len(bands), np.int64),
+           "abs_hist": np.zeros((len(bands), E), np.int64), "rel_hist": np.zeros((len(bands), E), np.int64)}
+    s, t = stereo_HxW.astype(np.float64), truth_HxW.astype(np.float64)
+    with np.errstate(invalid="ignore"):
+        for i, (lo, hi) in enumerate(bands):
+            inb = np.isfinite(t) & (t >= lo) & (t < hi)
+            both = inb & np.isfinite(s)
+            err = np.abs(s[both] - t[both])
+            acc["n_truth"][i], acc["n_valid"][i] = inb.sum(), both.sum()
+            acc["abs_hist"][i] = np.bincount(np.searchsorted(ERR_EDGES, err), minlength=E)
+            acc["rel_hist"][i] = np.bincount(np.searchsorted(ERR_EDGES, err / t[both]), minlength=E)
+    none = ~np.isfinite(t)
+    acc["no_truth"], acc["no_truth_valid"] = int(none.sum()), int((none & np.isfinite(s)).sum())
+    return acc
+
+
+def merge_acc(a: dict | None, b: dict | None) -> dict | None:
+    """Sum of two `quality_acc` results (None: nothing; lists from a JSON marker are accepted)."""
+    if a is None or b is None:
+        return a if b is None else {k: np.asarray(v) for k, v in b.items()}
+    return {k: np.asarray(v) + np.asarray(b[k]) for k, v in a.items()}
+
+
+def _hist_median(h) -> float:
+    h = np.asarray(h, np.float64)
+    if h.sum() == 0:
+        return float("nan")
+    i = int(np.searchsorted(np.cumsum(h), h.sum() / 2))
+    if i == 0:
+        return float(ERR_EDGES[0] / 2)
+    return float(np.sqrt(ERR_EDGES[i - 1] * ERR_EDGES[min(i, len(ERR_EDGES) - 1)]))
+
+
+def quality_rows(acc: dict | None) -> list[dict]:
+    """Rows like `stereo.quality` (band, n_truth, valid_fraction, median_abs_error_m, median_rel_error)."""
+    from input_pipeline import stereo
+
+    if acc is None:
+        return []
+    rows = []
+    for i, (lo, hi) in enumerate(stereo.BANDS_M):
+        n = acc["n_truth"][i]
+        rows.append(dict(band=f"{lo:g}-{hi:g} m", n_truth=n, valid_fraction=acc["n_valid"][i] / n if n else float("nan"),
+                         median_abs_error_m=_hist_median(acc["abs_hist"][i]),
+                         median_rel_error=_hist_median(acc["rel_hist"][i])))
+    n = acc["no_truth"]
+    rows.append(dict(band="no truth", n_truth=n, valid_fraction=acc["no_truth_valid"] / n if n else float("nan"),
+                     median_abs_error_m=float("nan"), median_rel_error=float("nan")))
+    return rows
+
+
+def negatives_report(truth, model, truth_HxW, pose, neg_uv, cls_N, hw, *, max_range_m: float) -> dict:
+    """Counts for the rock negatives against truth: negative pixels on true rocks (terrain class
+    'rock' at the pixel's truth ground point), and true wheel-hazard rocks in view (top point inside
+    the image, within `max_range_m` of the camera, not hidden by nearer ground) found by at least one
+    negative pixel within its footprint (major semi-axis + 10 cm)."""
+    names = list(truth.class_names)
+    rock = names.index("rock") if "rock" in names else -1
+    known = cls_N >= 0
+    out = {"neg_px": int(len(neg_uv)), "neg_px_with_truth": int(known.sum()),
+           "neg_px_on_rock": int(np.sum(cls_N[known] == rock)), "hazard_rocks_in_view": 0, "hazard_rocks_found": 0}
+    rk = truth.rocks
+    if not len(rk.get("x", ())):
+        return out
+    hz = np.asarray(rk.get("wheel_hazard", np.zeros(len(rk["x"]))), bool)
+    top = np.stack([rk["x"], rk["y"], rk["z_ground"] - rk["height"]], axis=1)[hz]
+    if not len(top):
+        return out
+    P = pose.inverse().apply(top)
+    uv = model.project(P)
+    H, W = hw
+    d = np.linalg.norm(P - model.C, axis=1)
+    ok = np.all(np.isfinite(uv), axis=1)
+    ok[ok] = (uv[ok, 0] >= 0) & (uv[ok, 0] <= W - 1) & (uv[ok, 1] >= 0) & (uv[ok, 1] <= H - 1)
+    ok &= d <= max_range_m
+    major = np.asarray(rk["major"])[hz]
+    if ok.any():
+        px = np.rint(uv[ok]).astype(np.int64)
+        t = truth_HxW[px[:, 1], px[:, 0]].astype(np.float64)
+        ok[np.flatnonzero(ok)] = np.isfinite(t) & (t >= d[ok] - np.maximum(0.3, major[ok]))
+    out["hazard_rocks_in_view"] = int(ok.sum())
+    if ok.any() and len(neg_uv):
+        site = truth_points(model, truth_HxW, neg_uv, pose)
+        good = np.all(np.isfinite(site), axis=1)
+        if good.any():
+            xy = top[ok, :2]
+            dist = np.hypot(site[good, None, 0] - xy[None, :, 0], site[good, None, 1] - xy[None, :, 1])
+            out["hazard_rocks_found"] = int(np.sum((dist <= major[ok][None] + 0.1).any(axis=0)))
+    return out
+
+
+def frame_labels(sol, k: int, segs: segments.Segments, settings: Settings, sol_index: int) -> dict:
+    """Labels of frame k of a sol (everything but the features); `skip` when no track pixel is visible.
+
+    Every label reads the stereo range of the frame's own left/right pair; a synthetic sol's truth
+    (ray-cast range, terrain) is read only for the evaluation fields (truth_class of the refs,
+    dense truth, seg_true_slip) and the reports in `stats`."""
     from jtrav.deploy import frames as rf
 
     fr = sol.frames[k]
     image = fr.load_left()
     hw = image.shape[:2]
-    range_img = fr.load_range() if getattr(fr, "range", None) is not None else None
+    bits = image_bits(sol, image)
+    range_img = stereo_range(fr, image, settings, bits)
+    truth_img = truth_range(sol, fr)
     pose = rf.Pose(fr.position, fr.quaternion)
     model = fr.left_model
     t_stop = sol.frames[k + 1].time if settings.until_next_image and k + 1 < len(sol.frames) else None
     track, win = labels.project_track(
         sol.telemetry, segs, pose, model, hw, range_img, t_image=fr.time, t_stop=t_stop,
         length_m=settings.track_length_m, width_m=settings.wheel_width_m,
-        abs_tol=settings.range_abs_tol_m, rel_tol=settings.range_rel_tol)
+        abs_tol=settings.range_abs_tol_m, rel_tol=settings.range_rel_tol, wheels_xy=labels.WHEEL_SETS[settings.wheels])
     stats = {"track_px": int(len(track.uv_Nx2)), "visible_px": int(track.visible_N.sum()),
-             "unverified": range_img is None}
+             "stereo_valid_px": int(np.isfinite(range_img).sum()), "image_px": int(hw[0] * hw[1])}
+    if truth_img is not None:
+        stats["stereo_quality"] = quality_acc(range_img, truth_img)
     # Segments of the drive window that have samples -> local ids 0..S-1.
     win_seg = np.unique(segs.seg_T[win])
+    win_seg = win_seg[win_seg >= 0]
     win_seg = win_seg[segs.count_S[win_seg] > 0]
-    local = np.full(segs.num + 1, -1, np.int64)
+    local = np.full(segs.num + 1, -1, np.int64)  # index -1 (no interval) stays -1
     local[win_seg] = np.arange(len(win_seg))
     vis = track.visible_N & np.isin(track.seg_N, win_seg)
     if not vis.any():
@@ -122,35 +342,47 @@ def frame_labels(sol, k: int, segs: segments.Segments, settings: Settings, sol_i
     rng = np.random.default_rng((settings.seed, sol_index, k))
     t_uv, t_seg = track.uv_Nx2[vis], local[track.seg_N[vis]]
     keep = _subsample(len(t_uv), settings.max_track, rng)
+    bright, contrast = image_stats(image, bits)
+    true_slip = interval_true_slip(sol.truth, segs.num)
     ex = {
         "image_hw": np.array(hw, np.int32), "sol_index": sol_index, "frame_index": k,
         "track_uv": t_uv[keep].astype(np.float32), "track_seg": t_seg[keep].astype(np.int32),
         "track_slip": segs.slip_S[win_seg][t_seg[keep]].astype(np.float32),
         "seg_psd": segs.psd_SxF[win_seg], "seg_slip": segs.slip_S[win_seg].astype(np.float32),
+        "seg_true_slip": true_slip[win_seg].astype(np.float32),
     }
-    if range_img is not None:
-        neg = hazards.hazard_pixels(model, range_img, exclude_uv=track.uv_Nx2, cell_m=settings.hazard_cell_m,
+    ex["track_ref"] = ref_rows(t_uv[keep], range_img, bright, contrast,
+                               truth_class(sol.truth, model, truth_img, t_uv[keep], pose))
+    neg_all = hazards.hazard_pixels(model, range_img, exclude_uv=track.uv_Nx2, cell_m=settings.hazard_cell_m,
                                     height_m=settings.hazard_height_m)
-        ex["neg_uv"] = neg[_subsample(len(neg), settings.max_neg, rng)].astype(np.float32)
-    else:
-        ex["neg_uv"] = np.zeros((0, 2), np.float32)
+    neg = neg_all[_subsample(len(neg_all), settings.max_neg, rng)]
+    ex["neg_uv"] = neg.astype(np.float32)
+    ex["neg_ref"] = ref_rows(neg, range_img, bright, contrast, truth_class(sol.truth, model, truth_img, neg, pose))
+    if sol.truth is not None and truth_img is not None:
+        cls_all = truth_class(sol.truth, model, truth_img, neg_all, pose)
+        stats["negatives_truth"] = negatives_report(sol.truth, model, truth_img, pose, neg_all, cls_all, hw,
+                                                    max_range_m=hazards.MAX_RANGE_M)
     mask_uv, used = masks.expand(image, t_uv, source=settings.mask_source,
                                  mask_path=masks.default_mask_path(fr.left), min_cover=settings.mask_min_cover)
     ex["mask_uv"] = mask_uv[_subsample(len(mask_uv), settings.max_mask, rng)].astype(np.float32)
-    if sol.truth is not None and range_img is not None:
-        ex["dense_uv"], ex["dense_slip"] = dense_truth(sol.truth, model, range_img, pose, n=settings.max_dense, rng=rng)
+    if sol.truth is not None and truth_img is not None:
+        ex["dense_uv"], ex["dense_slip"] = dense_truth(sol.truth, model, truth_img, pose, n=settings.max_dense, rng=rng)
     else:
         ex["dense_uv"], ex["dense_slip"] = np.zeros((0, 2), np.float32), np.zeros(0, np.float32)
     stats.update(negatives=int(len(ex["neg_uv"])), mask_px=int(len(mask_uv)), mask_source=used,
-                 dense=int(len(ex["dense_uv"])), segments=int(len(win_seg)))
+                 dense=int(len(ex["dense_uv"])), segments=int(len(win_seg)),
+                 interval_track_px=np.bincount(win_seg[t_seg[keep]], minlength=segs.num))
     return {"stats": stats, "skip": False, "example": ex, "image": image}
 
 
 def sol_examples(sol, sol_index: int, encoder, settings: Settings, stats: dict, *, progress=None):
     """Yield the examples of one sol (features included), counting into `stats` as it goes."""
-    segs = segments.build_segments(sol.telemetry, name=f"sol {sol.name} telemetry")
-    stats.update({"frames": len(sol.frames), "examples": 0, "skipped_no_track": 0, "unverified": 0, "track_px": 0,
-                  "visible_px": 0, "negatives": 0, "mask_px": 0, "dense": 0, "mask_sources": {}})
+    segs = segments.build_segments(sol.telemetry, name=str(sol.path / "telemetry.npz"))
+    stats.update({"frames": len(sol.frames), "examples": 0, "skipped_no_track": 0, "track_px": 0,
+                  "visible_px": 0, "negatives": 0, "mask_px": 0, "dense": 0, "mask_sources": {},
+                  "stereo_valid_px": 0, "image_px": 0})
+    quality, neg_truth = None, None
+    interval_px = np.zeros(segs.num, np.int64)
     pending = []
 
     def flush():
@@ -170,9 +402,13 @@ def sol_examples(sol, sol_index: int, encoder, settings: Settings, stats: dict, 
     for k in range(len(sol.frames)):
         lab = frame_labels(sol, k, segs, settings, sol_index)
         st = lab["stats"]
-        stats["unverified"] += int(st["unverified"])
-        for key in ("track_px", "visible_px", "negatives", "mask_px", "dense"):
+        for key in ("track_px", "visible_px", "negatives", "mask_px", "dense", "stereo_valid_px", "image_px"):
             stats[key] += st.get(key, 0)
+        quality = merge_acc(quality, st.get("stereo_quality"))
+        if "negatives_truth" in st:
+            neg_truth = {k: (neg_truth or {}).get(k, 0) + v for k, v in st["negatives_truth"].items()}
+        if "interval_track_px" in st:
+            interval_px += st["interval_track_px"]
         if lab["skip"]:
             stats["skipped_no_track"] += 1
         else:
@@ -185,6 +421,13 @@ def sol_examples(sol, sol_index: int, encoder, settings: Settings, stats: dict, 
     if pending:
         yield from flush()
     stats["examples"] = stats["frames"] - stats["skipped_no_track"]
+    # Reports (JSON-able): stereo quality and rock negatives against truth (synthetic sols), and the
+    # slip of every labelled interval with its stored track pixels, for the summary's counts.
+    stats["stereo_quality"] = None if quality is None else {k: np.asarray(v).tolist() for k, v in quality.items()}
+    stats["negatives_truth"] = neg_truth
+    used = interval_px > 0
+    stats["interval_slip"] = [float(v) for v in segs.slip_S[used]]
+    stats["interval_track_px"] = [int(v) for v in interval_px[used]]
 
 
 def write_sol(out: pathlib.Path, sol, sol_index: int, split: str, shard: int, n_shards: int, encoder, features,
@@ -343,6 +586,82 @@ def _encoder_from_markers(markers: dict):
     return types.SimpleNamespace(name=r["name"], grid=tuple(r["grid"]), dim=int(r["dim"]))
 
 
+def label_report(markers: dict, sols: list[dict]) -> dict:
+    """Summary of the sols' reports: stereo quality by band and rock negatives against truth
+    (synthetic sols), and per split the slip intervals and stored track pixels at or above the
+    train split's 90th percentile, computed both per interval and per track pixel."""
+    quality, neg = None, None
+    for x in sols:
+        m = markers[x["name"]]
+        quality = merge_acc(quality, m.get("stereo_quality"))
+        if m.get("negatives_truth"):
+            neg = {k: (neg or {}).get(k, 0) + v for k, v in m["negatives_truth"].items()}
+    per = {}
+    for split in SPLITS:
+        sl, px = [], []
+        for x in sols:
+            if x["split"] == split:
+                sl += markers[x["name"]].get("interval_slip", [])
+                px += markers[x["name"]].get("interval_track_px", [])
+        per[split] = (np.asarray(sl, np.float64), np.asarray(px, np.int64))
+    sl, px = per["train"]
+    p90_int = float(np.quantile(sl, 0.9)) if sl.size else float("nan")
+    # Pixel-weighted: every stored track pixel carries its interval's slip (as jtrav.train.slip_quantile).
+    p90_px = float(np.quantile(np.repeat(sl, px), 0.9)) if px.sum() else float("nan")
+    counts = {}
+    for split, (s, n) in per.items():
+        counts[split] = {"intervals": int(s.size), "track_px": int(n.sum()),
+                         "intervals_ge_p90_interval": int(np.sum(s >= p90_int)),
+                         "track_px_ge_p90_interval": int(n[s >= p90_int].sum()),
+                         "intervals_ge_p90_pixel": int(np.sum(s >= p90_px)),
+                         "track_px_ge_p90_pixel": int(n[s >= p90_px].sum()),
+                         "max_interval_slip": float(s.max()) if s.size else float("nan")}
+    out = {"stereo_quality": quality_rows(quality), "train_p90_interval_slip": p90_int,
+           "train_p90_pixel_slip": p90_px, "splits": counts}
+    if neg:
+        out["negatives"] = {**neg,
+                            "fraction_on_rock": neg["neg_px_on_rock"] / neg["neg_px_with_truth"] if neg["neg_px_with_truth"] else float("nan"),
+                            "hazard_rock_recall": neg["hazard_rocks_found"] / neg["hazard_rocks_in_view"] if neg["hazard_rocks_in_view"] else float("nan")}
+    return out
+
+
+def format_report(rep: dict) -> str:
+    """The `label_report` as the text the job prints."""
+    f = lambda v, p=3: "-" if v is None or not np.isfinite(v) else f"{v:.{p}f}"  # noqa: E731
+    lines = []
+    if rep["stereo_quality"]:
+        lines.append("stereo range vs truth (evaluation only): band | truth px | valid fraction | median abs err m | median rel err")
+        for r in rep["stereo_quality"]:
+            lines.append(f"  {r['band']:>9} | {r['n_truth']:9d} | {f(r['valid_fraction'])} | "
+                         f"{f(r['median_abs_error_m'])} | {f(r['median_rel_error'])}")
+    if "negatives" in rep:
+        n = rep["negatives"]
+        lines.append(f"rock negatives vs truth: {n['neg_px']} px, {f(n['fraction_on_rock'])} on true rocks; "
+                     f"wheel-hazard rocks in view found {n['hazard_rocks_found']} / {n['hazard_rocks_in_view']} "
+                     f"({f(n['hazard_rock_recall'])})")
+    lines.append(f"train p90 slip: {f(rep['train_p90_interval_slip'], 4)} over intervals, "
+                 f"{f(rep['train_p90_pixel_slip'], 4)} over track pixels (as jtrav.train.slip_quantile)")
+    lines.append("split | intervals (>= p90 by interval / by pixel) | track px (>= p90 by interval / by pixel) | max interval slip")
+    for split, c in rep["splits"].items():
+        lines.append(f"  {split:5s} | {c['intervals']:5d} ({c['intervals_ge_p90_interval']} / {c['intervals_ge_p90_pixel']}) | "
+                     f"{c['track_px']:8d} ({c['track_px_ge_p90_interval']} / {c['track_px_ge_p90_pixel']}) | "
+                     f"{f(c['max_interval_slip'], 4)}")
+    return "\n".join(lines)
+
+
+def _json_safe(obj):
+    """NaN -> None, NumPy scalars -> Python, recursively (metadata.json is strict JSON)."""
+    if isinstance(obj, dict):
+        return {k: _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_json_safe(v) for v in obj]
+    if isinstance(obj, (float, np.floating)):
+        return None if not np.isfinite(obj) else float(obj)
+    if isinstance(obj, np.integer):
+        return int(obj)
+    return obj
+
+
 def _finalize(out, ds, jobs, markers, settings, *, log, seconds) -> dict:
     enc = _WORKER.get("enc") or _encoder_from_markers(markers) or _make_encoder(settings)
     spec = _features_spec(enc)
@@ -356,12 +675,15 @@ def _finalize(out, ds, jobs, markers, settings, *, log, seconds) -> dict:
     splits = {s: [x["name"] for x in sols if x["split"] == s] for s in SPLITS}
     counts = {s: sum(x["examples"] for x in sols if x["split"] == s) for s in SPLITS}
     tot = {k: sum(markers[s["name"]][k] for s in sols)
-           for k in ("frames", "skipped_no_track", "unverified", "track_px", "visible_px", "negatives", "mask_px", "dense")}
+           for k in ("frames", "skipped_no_track", "track_px", "visible_px", "negatives", "mask_px", "dense",
+                     "stereo_valid_px", "image_px")}
+    report = label_report(markers, sols)
     meta = {
         "encoder": {"name": enc.name, "weights": settings.weights, "image_size": settings.image_size,
                     "grid": list(enc.grid), "dim": int(enc.dim)},
         "grid": list(enc.grid), "dim": int(enc.dim), "F": segments.F, "psd_channels": list(segments.CHANNELS),
         "psd_nfft": segments.NFFT, "sols": sols, "splits": splits, "examples": counts, "totals": tot,
+        "ref_columns": list(records.REF_COLUMNS), "label_report": _json_safe(report),
         "settings": dataclasses.asdict(settings), "settings_fingerprint": settings.fingerprint(),
     }
     records.write_metadata(out, features=spec, split_shards=split_shards, metadata=meta,
@@ -373,5 +695,7 @@ def _finalize(out, ds, jobs, markers, settings, *, log, seconds) -> dict:
             f"{sum(x['skipped_no_track'] for x in ns)} skipped (no visible track pixel)")
     log(f"  images {tot['frames']}, track pixels {tot['track_px']} projected / {tot['visible_px']} visible, "
         f"negatives {tot['negatives']}, mask pixels {tot['mask_px']}, dense truth {tot['dense']}, "
-        f"frames without range image {tot['unverified']}; {seconds:.1f} s")
+        f"stereo range on {tot['stereo_valid_px'] / max(tot['image_px'], 1):.1%} of the pixels; {seconds:.1f} s")
+    for line in format_report(report).splitlines():
+        log("  " + line)
     return meta

@@ -1,9 +1,13 @@
 """Non-driven geometric hazards from depth: the rock negatives of the ranking loss.
 
 Rule (constants below; docs/examples.md repeats them), in the spirit of ENav's height-map checks:
-1. Unproject the range image to 3D in the rover frame of the image: P = origin + range * dir along
-   each pixel's ray (range measured from the camera along the ray); pixels with invalid range
-   (non-finite, <= 0) or beyond `MAX_RANGE_M` (15 m, where stereo depth gets coarse) are ignored.
+1. Unproject the range image (the frame's stereo range) to 3D in the rover frame of the image:
+   P = origin + range * dir along each pixel's ray (range measured from the camera along the ray);
+   pixels with invalid range (non-finite, <= 0) or beyond `MAX_RANGE_M` (6 m) are ignored. Stereo
+   range error grows as range squared (dZ = Z^2 dd / (f B)); beyond ~6 m at the default world's
+   320 x 240 pair it exceeds the 0.15 m height test and the "rocks" are mostly noise: on 2 default
+   sols (every third frame) 90% of the negative pixels lay on true rocks within 6 m, 26% within 8 m,
+   9% within 15 m (docs/labels.md). 6 m is also ENav's candidate-path horizon, the tracks' length.
    Large images are evaluated on every `stride`-th pixel (stride chosen so about `TARGET_POINTS`
    remain), enough for the few hundred negatives an image keeps.
 2. Grid the points in rover x, y into `CELL_M` (1 m) cells. For each cell, fit the ground plane
@@ -24,7 +28,7 @@ from scipy import ndimage
 
 CELL_M = 1.0
 HEIGHT_M = 0.15
-MAX_RANGE_M = 15.0
+MAX_RANGE_M = 6.0
 MIN_POINTS = 30
 TARGET_POINTS = 250_000
 EXCLUDE_DILATE_PX = 2

@@ -1,10 +1,15 @@
 """Wheel-track labels: the front wheels' contact paths of the drive after an image, in its pixels.
 
-Rules (constants below; docs/examples.md repeats them):
-- Wheels: Perseverance's front wheel centres are at (1.185, -+1.0625) m in the rover frame
-  (x forward, y right, z down, origin on the ground under the middle axle; MARS_FACTS, from
-  JPL's m2020 URDF). The contact path is the ground point below each centre, z = 0 of the rover
-  frame at each telemetry pose, 0.33 m wide (`WHEEL_WIDTH_M`) across the rover's y axis.
+Rules (constants below; docs/labels.md and docs/examples.md repeat them):
+- Wheels: by default the two front wheels (`WHEEL_SETS["front"]`), as in the paper: they are the
+  ones that meet the terrain first and whose slip the ranking learns, and the rear wheels run in
+  their lines (same y). Perseverance's wheel centres (rover frame, x forward, y right, z down,
+  origin on the ground under the middle axle; from JPL's m2020 URDF, the same numbers as
+  jtrav/sim/rover.py): front (1.185, -+1.0625) m, middle (0.0, -+1.1845) m, rear (-1.075,
+  -+1.0625) m, so the middle wheels run ~12 cm wider than the front and rear ones and leave their
+  own strip outside the front tracks. `wheels="six"` projects all six. The contact path is the
+  ground point below each centre, z = 0 of the rover frame at each telemetry pose, 0.33 m wide
+  (`WHEEL_WIDTH_M`) across the rover's y axis.
 - Drive: from the image time, the telemetry poses that follow, until the rover origin has
   travelled `TRACK_LENGTH_M` = 6 m (ENav's ~6 m candidate-path horizon, MARS_FACTS/PIA26073)
   or the sol's telemetry ends; `until_next_image=True` also stops at the next image's time.
@@ -14,12 +19,16 @@ Rules (constants below; docs/examples.md repeats them):
   form a hole-free ribbon. Points are taken from SITE into the rover frame of the image pose and
   projected through the image's camera model (which lives in that ROVER_NAV frame).
 - Pixels: sample (x, y) rounded to the nearest pixel centre, inside the image; each pixel keeps the
-  sample nearest the camera (its range and 1 m segment).
-- Visibility: a pixel is kept if the frame's range image is valid there (finite, > 0) and
+  sample nearest the camera (its range and segment).
+- Visibility: a pixel is kept if the frame's range image (stereo, in input_pipeline/features.py)
+  is valid there (finite, > 0) and
   |range - |P - C|| <= max(`RANGE_ABS_TOL_M` 0.15 m, `RANGE_REL_TOL` 3% of the range), C the
   camera centre; stereo range error grows with range, hence the relative term. Without a range
   image every in-image pixel is kept (counted as `unverified` in the stats).
-- Slip and segment: the pixel's sample's 1 m segment (input_pipeline/segments.py) gives both.
+- Slip and segment: the visual-odometry interval (input_pipeline/segments.py) holding the time of
+  the pixel's sample (the telemetry time interpolated along the path) gives both: one chassis-level
+  slip for every track pixel of an interval, whichever wheel made it, as in the paper. Samples
+  outside every interval get segment -1 (no label).
 """
 
 from __future__ import annotations
@@ -31,6 +40,10 @@ import numpy as np
 from jtrav.deploy import frames
 
 FRONT_WHEELS_XY = ((1.185, -1.0625), (1.185, 1.0625))
+WHEEL_SETS = {
+    "front": FRONT_WHEELS_XY,
+    "six": FRONT_WHEELS_XY + ((0.0, -1.1845), (0.0, 1.1845), (-1.075, -1.0625), (-1.075, 1.0625)),
+}
 WHEEL_WIDTH_M = 0.33
 TRACK_LENGTH_M = 6.0
 PX_STEP = 0.5
@@ -85,7 +98,9 @@ def _interp_rows(a_NxK, i_M, f_M):
 
 def wheel_points(pos_Nx3, quat_Nx4, dist_N, image_pose, cam_C, ifov, *,
                  wheels_xy=FRONT_WHEELS_XY, width_m=WHEEL_WIDTH_M, px_step=PX_STEP):
-    """Dense contact-path samples in the image's rover frame: (P_Mx3, rover distance travelled_M)."""
+    """Dense contact-path samples in the image's rover frame: (P_Mx3, dist_N interpolated at each sample_M).
+
+    `dist_N` is any per-pose value carried to the samples (distance travelled, or the telemetry time)."""
     to_image = image_pose.inverse()
     R_Nx3x3 = frames.quat_to_matrix(quat_Nx4)
     lat_Nx3 = R_Nx3x3[:, :, 1] @ to_image.rotation().T  # rover y axis at each pose, in the image frame
@@ -153,11 +168,12 @@ def project_track(telemetry, segments, image_pose, model, hw, range_HxW=None, *,
                   wheels_xy=FRONT_WHEELS_XY) -> tuple[Track, slice]:
     """Track pixels of one image and the telemetry window they come from (module docstring)."""
     win = drive_window(telemetry["time"], segments.dist_T, t_image, length_m=length_m, t_stop=t_stop)
-    pos, quat, dist = telemetry["position"][win], telemetry["quaternion"][win], segments.dist_T[win]
+    pos, quat = telemetry["position"][win], telemetry["quaternion"][win]
+    t_N = np.asarray(telemetry["time"][win], np.float64)
     if len(pos) < 2:
         empty = np.zeros((0,), np.int32)
         return Track(np.zeros((0, 2), np.int32), empty, np.zeros(0, np.float32), np.zeros(0, bool)), win
-    P, d = wheel_points(np.asarray(pos, float), np.asarray(quat, float), dist, image_pose, model.C,
-                        ifov_rad(model, hw), wheels_xy=wheels_xy, width_m=width_m, px_step=px_step)
-    seg = np.floor(d / segments.length_m + 1e-9).astype(np.int64)
+    P, t_M = wheel_points(np.asarray(pos, float), np.asarray(quat, float), t_N, image_pose, model.C,
+                          ifov_rad(model, hw), wheels_xy=wheels_xy, width_m=width_m, px_step=px_step)
+    seg = segments.at_time(t_M)
     return rasterise(model, P, seg, hw, range_HxW, abs_tol=abs_tol, rel_tol=rel_tol), win

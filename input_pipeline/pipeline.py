@@ -18,6 +18,12 @@ reader scatters each example's feature bytes from its shard straight into the ba
 (input_pipeline/shard_reader.py), `reader="arrayrecord"` goes through array_record's reader.
 The `feats` arrays come from a small pool and are refilled only once nothing references them.
 
+Uncapped reads (evaluation). `max_sizes="stored"` (or a key set to None, e.g. `{"track": None}`)
+sizes that row axis to the largest row count stored in the split (read from the shards' record
+index, no decoding), so no row is ever subsampled and an evaluation scores every stored pixel.
+Training keeps its caps (the experiment's `data.max_sizes`): its compiled step needs small fixed
+shapes.
+
 Bad input. A record that fails to read or parse raises an error naming its shard file. An example
 with no track pixel becomes a padding row and is counted (`loader.skipped`, logged).
 """
@@ -35,10 +41,12 @@ import numpy as np
 from input_pipeline import records, shard_reader
 
 DEFAULT_MAX_SIZES = {"track": 2048, "seg": 8, "neg": 256, "mask": 1024, "dense": 1024}
-_ROWS = {  # batch size key -> stored fields sharing its rows
-    "track": ("track_uv", "track_slip", "track_seg"), "neg": ("neg_uv",), "mask": ("mask_uv",),
-    "dense": ("dense_uv", "dense_slip"),
+STORED = "stored"  # max_sizes=STORED: every row axis as large as the split's largest stored example
+_ROWS = {  # batch size key -> stored fields sharing its rows (those a dataset lacks are left out)
+    "track": ("track_uv", "track_slip", "track_seg", "track_ref"), "neg": ("neg_uv", "neg_ref"),
+    "mask": ("mask_uv",), "dense": ("dense_uv", "dense_slip"),
 }
+_SEG_FIELDS = ("seg_psd", "seg_slip", "seg_true_slip")
 _log = logging.getLogger(__name__)
 
 
@@ -59,6 +67,10 @@ class Loader:
             raise ValueError(f"shard_index {shard_index} not in [0, {shard_count})")
         if num_epochs is not None and num_epochs < 1:
             raise ValueError(f"num_epochs must be >= 1 or None, got {num_epochs}")
+        if max_sizes == STORED:
+            max_sizes = dict.fromkeys(DEFAULT_MAX_SIZES)
+        if not isinstance(max_sizes, dict):
+            raise ValueError(f"max_sizes must be a dict or {STORED!r}, got {max_sizes!r}")
         unknown = set(max_sizes) - set(DEFAULT_MAX_SIZES)
         if unknown:
             raise ValueError(f"max_sizes: unknown keys {sorted(unknown)} (known: {sorted(DEFAULT_MAX_SIZES)})")
@@ -75,7 +87,12 @@ class Loader:
         self.reader = reader
         lengths = self.info.splits[split].shard_lengths
         self._shards = [shard_reader.ShardReader(p, n, self.features) for p, n in zip(self.paths, lengths)]
+        self._rows = {k: tuple(f for f in fs if f in self.features) for k, fs in _ROWS.items()}
+        self._seg_fields = tuple(f for f in _SEG_FIELDS if f in self.features)
         self.max_sizes = {**DEFAULT_MAX_SIZES, **max_sizes}
+        if any(v is None for v in self.max_sizes.values()):
+            stored = self.stored_max_sizes()
+            self.max_sizes = {k: stored[k] if v is None else v for k, v in self.max_sizes.items()}
         self.batch_size, self.seed = int(batch_size), int(seed)
         self.shard_index, self.shard_count = int(shard_index), int(shard_count)
         self.num_epochs = num_epochs
@@ -97,6 +114,22 @@ class Loader:
         ds = order.map_with_index(self._read).batch(self.batch_size, drop_remainder=False, batch_fn=self._collate)
         self._ds = ds.to_iter_dataset(grain.ReadOptions(num_threads=num_threads, prefetch_buffer_size=prefetch))
         self._it = iter(self._ds)
+
+    def stored_max_sizes(self) -> dict[str, int]:
+        """Largest row count of each row axis over the split's stored examples (at least 1).
+
+        Byte lengths from the shards' record index: no field is decoded."""
+        first = {"track": "track_slip", "seg": "seg_slip", "neg": "neg_uv", "mask": "mask_uv", "dense": "dense_slip"}
+        row_bytes = {}
+        for key, f in first.items():
+            feat = self.features[f]
+            row_bytes[key] = int(np.prod(feat.shape[1:], dtype=np.int64)) * np.dtype(feat.np_dtype).itemsize
+        out = dict.fromkeys(first, 1)
+        for reader in self._shards:
+            for _, _, rec in reader.index():
+                for key, f in first.items():
+                    out[key] = max(out[key], rec[f][2] // row_bytes[key])
+        return out
 
     def __len__(self) -> int:
         if self.num_epochs is None:
@@ -192,13 +225,14 @@ class Loader:
         S = m["seg"]
         out = {
             "feats": self._feats_buffer(),  # every row is written below
-            "seg_psd": np.zeros((B, S, self.num_freq), np.float32), "seg_slip": np.zeros((B, S), np.float32),
             "sol_index": np.full(B, -1, np.int32), "frame_index": np.full(B, -1, np.int32),
             "image_hw": np.zeros((B, 2), np.int32),
         }
-        for key, fields in _ROWS.items():
+        for f in self._seg_fields:
+            out[f] = np.zeros((B, S, *self.features[f].shape[1:]), self.features[f].np_dtype)
+        for key, fields in self._rows.items():
             for f in fields:
-                out[f] = np.zeros((B, m[key], 2) if f.endswith("_uv") else (B, m[key]), _DTYPES[f])
+                out[f] = np.zeros((B, m[key], *self.features[f].shape[1:]), self.features[f].np_dtype)
         # One generator per batch, seeded by its first stream position: reproducible, and cheap.
         rng = np.random.default_rng((self.seed, self.shard_index, items[0][0]))
         rows = [b for b in range(len(items)) if items[b][1] is not None]
@@ -220,26 +254,30 @@ class Loader:
             out["sol_index"][rows] = [ex["sol_index"] for ex in exs]
             out["frame_index"][rows] = [ex["frame_index"] for ex in exs]
         # Segments first: dropping a segment drops its track pixels.
-        cols = {key: [] for key in _ROWS}
+        cols = {key: [] for key in self._rows}
         n_seg = np.zeros(B, np.int64)
+        tf, sf = self._rows["track"], self._seg_fields
         for b, ex in zip(rows, exs):
-            seg_uv, seg_slip, seg_id = ex["track_uv"], ex["track_slip"], ex["track_seg"]
-            psd, sslip = ex["seg_psd"], ex["seg_slip"]
-            if len(sslip) > S:
-                seg_keep = rng.choice(len(sslip), size=S, replace=False, shuffle=False)
-                remap = np.full(len(sslip), -1, np.int32)
+            track = [ex[f] for f in tf]  # track_uv, track_slip, track_seg[, track_ref]
+            segv = [ex[f] for f in sf]   # seg_psd, seg_slip[, seg_true_slip]
+            n_s = len(ex["seg_slip"])
+            if n_s > S:
+                seg_keep = rng.choice(n_s, size=S, replace=False, shuffle=False)
+                remap = np.full(n_s, -1, np.int32)
                 remap[seg_keep] = np.arange(S, dtype=np.int32)
-                new_id = remap[np.clip(seg_id, 0, len(sslip) - 1)]
+                new_id = remap[np.clip(ex["track_seg"], 0, n_s - 1)]
                 keep = new_id >= 0
-                seg_uv, seg_slip, seg_id = seg_uv[keep], seg_slip[keep], new_id[keep]
-                psd, sslip = psd[seg_keep], sslip[seg_keep]
-            n_seg[b] = len(sslip)
-            out["seg_psd"][b, :len(sslip)], out["seg_slip"][b, :len(sslip)] = psd, sslip
-            cols["track"].append((seg_uv, seg_slip, seg_id))
+                track = [new_id[keep] if f == "track_seg" else v[keep] for f, v in zip(tf, track)]
+                segv = [v[seg_keep] for v in segv]
+                n_s = S
+            n_seg[b] = n_s
+            for f, v in zip(sf, segv):
+                out[f][b, :n_s] = v
+            cols["track"].append(tuple(track))
             for key in ("neg", "mask", "dense"):
-                cols[key].append(tuple(ex[f] for f in _ROWS[key]))
+                cols[key].append(tuple(ex[f] for f in self._rows[key]))
         out["seg_mask"] = np.arange(S) < n_seg[:, None]
-        for key, fields in _ROWS.items():
+        for key, fields in self._rows.items():
             K = m[key]
             n = np.zeros(B, np.int64)
             n[rows] = [c[0].shape[0] for c in cols[key]]
@@ -255,10 +293,6 @@ class Loader:
                     np.take(v, sel[r], axis=0, out=out[f][b], mode="clip")  # indices are valid rows
             out[f"{key}_mask"] = np.arange(K) < np.minimum(n, K)[:, None]
         return out
-
-
-_DTYPES = {"track_uv": np.float32, "track_slip": np.float32, "track_seg": np.int32, "neg_uv": np.float32,
-           "mask_uv": np.float32, "dense_uv": np.float32, "dense_slip": np.float32}
 
 
 def _subsample_rows(n_R: np.ndarray, k: int, rng) -> np.ndarray:
@@ -280,12 +314,14 @@ def _exists(path: str) -> bool:
 
 def make_loader(data_dir, split: str, *, batch_size: int, seed: int, num_epochs: int | None = None,
                 shard_index: int | None = None, shard_count: int | None = None,
-                max_sizes: dict | None = None, shuffle: bool = True, num_threads: int = 8,
+                max_sizes: dict | str | None = None, shuffle: bool = True, num_threads: int = 8,
                 prefetch: int = 4, reader: str = "direct") -> Loader:
     """Padded fixed-shape batches of one split (docs/examples.md); see the module docstring.
 
     `shard_index`/`shard_count` default to jax.process_index()/process_count(); `max_sizes`
-    overrides the row maxima of `DEFAULT_MAX_SIZES` (track P, seg S, neg M, mask Q, dense R).
+    overrides the row maxima of `DEFAULT_MAX_SIZES` (track P, seg S, neg M, mask Q, dense R); a key
+    set to None, or `max_sizes="stored"` for all of them, takes the largest row count stored in the
+    split (`Loader.stored_max_sizes`), so nothing is subsampled (evaluation).
     `reader`: 'direct' (input_pipeline/shard_reader.py: one kernel copy per feature tensor) or
     'arrayrecord' (array_record's reader through the `tfds` data source; verifies record hashes).
     """
@@ -294,5 +330,5 @@ def make_loader(data_dir, split: str, *, batch_size: int, seed: int, num_epochs:
         shard_index = pi if shard_index is None else shard_index
         shard_count = pc if shard_count is None else shard_count
     return Loader(data_dir, split, batch_size=batch_size, seed=seed, num_epochs=num_epochs,
-                  shard_index=shard_index, shard_count=shard_count, max_sizes=dict(max_sizes or {}),
+                  shard_index=shard_index, shard_count=shard_count, max_sizes=max_sizes if isinstance(max_sizes, str) else dict(max_sizes or {}),
                   shuffle=shuffle, num_threads=num_threads, prefetch=prefetch, reader=reader)

@@ -31,8 +31,14 @@ ROW_FIELDS = {
     "seg_psd": (("F",), np.float32), "seg_slip": ((), np.float32),
     "neg_uv": ((2,), np.float32), "mask_uv": ((2,), np.float32),
     "dense_uv": ((2,), np.float32), "dense_slip": ((), np.float32),
+    "track_ref": ((4,), np.float32), "neg_ref": ((4,), np.float32), "seg_true_slip": ((), np.float32),
 }
 SCALAR_FIELDS = ("sol_index", "frame_index")
+# Columns of `track_ref` / `neg_ref` (one row per `track_uv` / `neg_uv` row; docs/examples.md):
+# stereo range at the pixel (m, NaN where stereo is invalid), brightness (the left image scaled to
+# [0, 1] by its bit depth, 5 x 5 mean), contrast (9 x 9 local standard deviation of that image) and
+# the truth terrain class at the pixel's ground point (-1 without truth). For evaluation only.
+REF_COLUMNS = ("range_m", "brightness", "contrast", "truth_class")
 
 
 def example_features(*, grid: tuple[int, int], dim: int, num_freq: int) -> tfds.features.FeaturesDict:

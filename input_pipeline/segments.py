@@ -1,16 +1,31 @@
-"""1 m drive segments and their proprioceptive spectra.
+"""Label segments = the visual-odometry intervals of the telemetry, and their proprioceptive spectra.
 
-A sol's drive is cut into pieces of `length_m` (1 m) of distance travelled by the rover origin
-along the telemetry positions: sample t belongs to segment floor(d_t / length_m), d_t the
-cumulative path length at t. Samples taken while the rover stands still or turns in place join
-the segment they occur in.
+A slip measurement is made per visual-odometry (VO) interval: the rover stops, images, and the
+VO pose change since the previous stop is compared with the wheel odometry over the same drive
+(S = |dp_wo - dp_vo| / dist_wo). So each label segment is one such interval and carries exactly one
+measurement; cutting the drive at other places (e.g. every metre of estimated distance) would mix
+two measurements in one segment.
+
+What the telemetry must carry (docs/dataset.md, docs/labels.md):
+- `segment_start_time`, `segment_end_time` (K each, s, on the telemetry clock): interval k runs
+  over [start_k, end_k); in the synthetic format these are the capture times of frames k and
+  k+1, on real data the VO update times. Missing fields raise a ValueError naming the file and
+  the field: there is no fallback to distance cuts.
+- `slip` (T): the slip channel; its value over interval k is that interval's slip. In the format
+  it is constant over an interval (`slip[t] = segment_slip[segment_index[t]]`); the mean over the
+  interval's samples is taken, so a channel that varies inside an interval gives its average.
+  `segment_slip` itself is not read, which keeps the rule the same for data that lacks it.
+
+Telemetry samples outside every interval (before the first start, after the last end) belong to
+no segment (id -1): they are not driven between two VO updates.
 
 Each segment gets
-- `slip`: the mean of the telemetry slip channel over its samples, clipped to [0, 1];
+- `slip`: the slip channel over its samples (above), clipped to [0, 1]; NaN for an interval with
+  no telemetry sample;
 - `psd`: Welch power spectral densities (`scipy.signal.welch`, Hann window, mean removed) of
   nine channels, in the order of `CHANNELS`: tilt, slip, the 4 rocker-bogie angles and the
-  3 accelerations. Segments differ in length (a 1 m segment at 3-4 cm/s is ~200-270 samples at
-  8 Hz, a fast one far fewer), so the transform length is fixed instead of the input:
+  3 accelerations. Intervals differ in length (~1 m of drive at 3-4 cm/s plus the imaging stops:
+  ~200-270 samples at 8 Hz), so the transform length is fixed instead of the input:
   nfft = `NFFT` (64) always, nperseg = min(64, n) for a segment of n samples. A long segment is
   averaged over 50%-overlapping 64-sample windows (no truncation); a short one is one
   zero-padded window. Every segment therefore yields `N_FREQ` = NFFT/2 + 1 = 33 bins from 0 to
@@ -33,23 +48,36 @@ N_FREQ = NFFT // 2 + 1
 F = len(CHANNELS) * N_FREQ
 LOG_EPS = 1e-12
 MIN_SAMPLES = 4
-SEGMENT_LENGTH_M = 1.0
+INTERVAL_FIELDS = ("segment_start_time", "segment_end_time")
 
 
 @dataclasses.dataclass(frozen=True)
 class Segments:
-    """The segments of one sol's drive (S segments over T telemetry samples)."""
+    """The VO intervals of one sol's drive (S segments over T telemetry samples)."""
 
-    seg_T: np.ndarray        # int32 segment id of each telemetry sample
-    dist_T: np.ndarray       # float64 cumulative distance travelled (m)
-    slip_S: np.ndarray       # float32 mean slip per segment, in [0, 1]
+    seg_T: np.ndarray        # int32 segment of each telemetry sample, -1 outside every interval
+    dist_T: np.ndarray       # float64 cumulative distance travelled by the rover origin (m)
+    slip_S: np.ndarray       # float32 slip per segment, in [0, 1] (NaN: no sample)
     psd_SxF: np.ndarray      # float32 log10 PSDs, channel-major
     count_S: np.ndarray      # int32 telemetry samples per segment
-    length_m: float
+    start_S: np.ndarray      # float64 interval start times (s)
+    end_S: np.ndarray        # float64 interval end times (s)
 
     @property
     def num(self) -> int:
         return int(self.slip_S.shape[0])
+
+    def at_time(self, t_N) -> np.ndarray:
+        """Segment of each time (int64; -1 outside every interval)."""
+        return interval_of(self.start_S, self.end_S, t_N)
+
+
+def interval_of(start_S, end_S, t_N) -> np.ndarray:
+    """Index k of the interval [start_k, end_k) holding each time, -1 for none (intervals sorted)."""
+    t = np.asarray(t_N, np.float64)
+    k = np.searchsorted(start_S, t, side="right") - 1
+    inside = (k >= 0) & (t < end_S[np.clip(k, 0, len(end_S) - 1)]) if len(end_S) else np.zeros(t.shape, bool)
+    return np.where(inside, k, -1).astype(np.int64)
 
 
 def cumulative_distance(position_Tx3: np.ndarray) -> np.ndarray:
@@ -61,7 +89,7 @@ def sample_rate(time_T: np.ndarray, *, name: str = "telemetry") -> float:
     """Telemetry rate from the median sample spacing (robust to a few dropped samples)."""
     dt_T = np.diff(np.asarray(time_T, np.float64))
     if dt_T.size == 0 or not np.all(np.isfinite(dt_T)) or np.any(dt_T <= 0):
-        raise ValueError(f"{name}: 'time' must be finite and strictly increasing")
+        raise ValueError(f"{name}: field 'time' must be finite and strictly increasing")
     return float(1.0 / np.median(dt_T))
 
 
@@ -92,10 +120,32 @@ def segment_psd(x_NxC: np.ndarray, *, fs: float) -> np.ndarray:
     return np.log10(p_CxF.T + LOG_EPS).astype(np.float32).reshape(-1)
 
 
-def build_segments(telemetry: dict, *, length_m: float = SEGMENT_LENGTH_M, name: str = "telemetry") -> Segments:
-    """Cut a sol's drive into `length_m` pieces; slip and PSDs per piece (see module docstring)."""
-    if length_m <= 0:
-        raise ValueError(f"length_m must be positive, got {length_m}")
+def intervals(telemetry: dict, *, name: str = "telemetry") -> tuple[np.ndarray, np.ndarray]:
+    """(start_K, end_K) of the VO intervals, checked: finite, start < end, in time order, no overlap."""
+    for key in INTERVAL_FIELDS:
+        if key not in telemetry:
+            raise ValueError(f"{name}: field {key!r} is missing; label segments are the visual-odometry "
+                             "intervals (segment_start_time, segment_end_time), see docs/labels.md")
+    start = np.asarray(telemetry["segment_start_time"], np.float64)
+    end = np.asarray(telemetry["segment_end_time"], np.float64)
+    if start.ndim != 1 or start.shape != end.shape or start.size == 0:
+        raise ValueError(f"{name}: fields 'segment_start_time' {start.shape} and 'segment_end_time' {end.shape} "
+                         "must be two equal, non-empty 1-D arrays")
+    if not (np.all(np.isfinite(start)) and np.all(np.isfinite(end))):
+        raise ValueError(f"{name}: field 'segment_start_time' or 'segment_end_time' is not finite")
+    if np.any(end <= start):
+        k = int(np.flatnonzero(end <= start)[0])
+        raise ValueError(f"{name}: field 'segment_end_time'[{k}] = {end[k]} is not after its start {start[k]}")
+    if np.any(start[1:] < end[:-1] - 1e-9):
+        k = int(np.flatnonzero(start[1:] < end[:-1] - 1e-9)[0]) + 1
+        raise ValueError(f"{name}: field 'segment_start_time'[{k}] = {start[k]} starts before interval {k - 1} "
+                         f"ends ({end[k - 1]}); intervals must be in time order without overlap")
+    return start, end
+
+
+def build_segments(telemetry: dict, *, name: str = "telemetry") -> Segments:
+    """The sol's VO intervals with slip and PSDs (module docstring). `name` (the telemetry file)
+    goes into error messages."""
     pos_Tx3 = np.asarray(telemetry["position"], np.float64)
     T = len(telemetry["time"])
     if pos_Tx3.shape != (T, 3):
@@ -104,18 +154,18 @@ def build_segments(telemetry: dict, *, length_m: float = SEGMENT_LENGTH_M, name:
         raise ValueError(f"{name}: {T} telemetry samples, need at least 2")
     fs = sample_rate(telemetry["time"], name=name)
     x_TxC = channels_TxC(telemetry, name=name)
-    dist_T = cumulative_distance(pos_Tx3)
-    seg_T = np.floor(dist_T / length_m + 1e-9).astype(np.int32)
-    S = int(seg_T[-1]) + 1 if T else 0
-    # Samples are in time order, so each segment is a contiguous run.
-    bounds = np.searchsorted(seg_T, np.arange(S + 1), side="left")
+    start, end = intervals(telemetry, name=name)
+    seg_T = interval_of(start, end, telemetry["time"]).astype(np.int32)
+    S = len(start)
     psd_SxF = np.empty((S, F), np.float32)
-    slip_S = np.zeros(S, np.float32)
+    slip_S = np.full(S, np.nan, np.float32)
+    count_S = np.bincount(seg_T[seg_T >= 0], minlength=S).astype(np.int32)
+    # Samples are in time order, so each interval is a contiguous run of samples.
+    lo_S = np.searchsorted(np.asarray(telemetry["time"], np.float64), start, side="left")
     for s in range(S):
-        lo, hi = bounds[s], bounds[s + 1]
+        lo, hi = lo_S[s], lo_S[s] + count_S[s]
         psd_SxF[s] = segment_psd(x_TxC[lo:hi], fs=fs)
         if hi > lo:
             slip_S[s] = float(np.clip(np.mean(x_TxC[lo:hi, 1]), 0.0, 1.0))
-    count_S = np.diff(bounds).astype(np.int32)
-    return Segments(seg_T=seg_T, dist_T=dist_T, slip_S=slip_S, psd_SxF=psd_SxF, count_S=count_S,
-                    length_m=float(length_m))
+    return Segments(seg_T=seg_T, dist_T=cumulative_distance(pos_Tx3), slip_S=slip_S, psd_SxF=psd_SxF,
+                    count_S=count_S, start_S=start, end_S=end)

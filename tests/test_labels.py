@@ -29,9 +29,12 @@ def _drive(n=1400, *, speed=0.04, yaw_rate=0.0, hz=8.0):
     xy = np.cumsum(np.c_[np.cos(yaw), np.sin(yaw)] * step, axis=0) - [step, 0]
     q = frames.euler_to_quat(np.zeros(n), np.zeros(n), yaw)
     rng = np.random.default_rng(0)
+    # VO intervals every 200 samples (25 s: 1 m at 4 cm/s), the last one ending after the last sample.
+    start = t[0] + 100.0 + np.arange(0, n, 200) / hz
     return {"time": t + 100.0, "position": np.c_[xy, np.zeros(n)], "quaternion": q,
             "accel": rng.normal(0, 0.1, (n, 3)), "rocker_bogie": rng.normal(0, 0.01, (n, 4)),
-            "tilt": np.abs(rng.normal(0, 0.02, n)), "slip": np.clip(0.1 + 0.05 * np.sin(t / 5), 0, 1)}
+            "tilt": np.abs(rng.normal(0, 0.02, n)), "slip": np.clip(0.1 + 0.05 * np.sin(t / 5), 0, 1),
+            "segment_start_time": start, "segment_end_time": np.append(start[1:], t[-1] + 100.0 + 1 / hz)}
 
 
 def _ground_range(cam):
@@ -145,6 +148,30 @@ def test_segments_and_psd_lengths():
     bad = dict(tel, accel=tel["accel"][:, :2])
     with pytest.raises(ValueError, match="accel"):
         segments.build_segments(bad)
+    # Real data without VO interval times: one line naming the file and the field, no distance fallback.
+    no_vo = {k: v for k, v in tel.items() if k != "segment_end_time"}
+    with pytest.raises(ValueError, match="sol_x/telemetry.npz: field 'segment_end_time' is missing"):
+        segments.build_segments(no_vo, name="sol_x/telemetry.npz")
+    overlap = dict(tel, segment_start_time=tel["segment_start_time"] + np.r_[0, 30.0, np.zeros(8)])
+    with pytest.raises(ValueError, match="segment_"):
+        segments.build_segments(overlap)
+
+
+def test_segments_are_the_vo_intervals():
+    # Intervals of unequal length (not 1 m apart) with a constant slip each: a segment is exactly one
+    # interval, so its slip is that interval's value (a 1 m distance cut would average two of them).
+    tel = _drive(n=1200, speed=0.04)
+    start = tel["time"][0] + np.array([0.0, 10.0, 47.5, 80.0, 120.0])
+    end = np.append(start[1:], tel["time"][-1] + 0.125)
+    k = np.searchsorted(start, tel["time"], side="right") - 1
+    value = np.array([0.05, 0.4, 0.1, 0.3, 0.2])
+    tel = dict(tel, segment_start_time=start, segment_end_time=end, slip=value[k])
+    seg = segments.build_segments(tel)
+    assert seg.num == 5
+    np.testing.assert_allclose(seg.slip_S, value, rtol=1e-6)
+    np.testing.assert_array_equal(seg.seg_T, k)
+    np.testing.assert_array_equal(seg.count_S, np.bincount(k))
+    np.testing.assert_array_equal(seg.at_time([start[0] - 1, start[2], end[-1]]), [-1, 2, -1])
 
 
 def _plane_box_range(cam, *, slope=(0.05, -0.03), box=((4.0, 5.0), (-0.5, 0.5), 0.3)):

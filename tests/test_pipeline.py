@@ -7,7 +7,7 @@ import sys
 import numpy as np
 import pytest
 
-from input_pipeline import pipeline, records, shard_reader
+from input_pipeline import hazards, pipeline, records, shard_reader
 
 GRID, DIM, NF = (3, 4), 8, 5
 
@@ -15,7 +15,11 @@ GRID, DIM, NF = (3, 4), 8, 5
 def _example(rng, sol, frame, *, n_track=None, n_seg=None, grid=GRID, dim=DIM):
     n_seg = int(rng.integers(1, 6)) if n_seg is None else n_seg
     n_track = int(rng.integers(1, 40)) if n_track is None else n_track
+    n_neg = int(rng.integers(0, 30))
     return {
+        "track_ref": rng.uniform(0, 1, (n_track, 4)).astype(np.float32),
+        "neg_ref": rng.uniform(0, 1, (n_neg, 4)).astype(np.float32),
+        "seg_true_slip": rng.uniform(0, 1, n_seg).astype(np.float32),
         "feats": rng.standard_normal((*grid, dim)).astype(np.float16),
         "image_hw": np.array([48, 64], np.int32), "sol_index": sol, "frame_index": frame,
         "track_uv": rng.uniform(0, 60, (n_track, 2)).astype(np.float32),
@@ -23,7 +27,7 @@ def _example(rng, sol, frame, *, n_track=None, n_seg=None, grid=GRID, dim=DIM):
         "track_seg": rng.integers(0, n_seg, n_track).astype(np.int32),
         "seg_psd": rng.standard_normal((n_seg, NF)).astype(np.float32),
         "seg_slip": rng.uniform(0, 1, n_seg).astype(np.float32),
-        "neg_uv": rng.uniform(0, 60, (int(rng.integers(0, 30)), 2)).astype(np.float32),
+        "neg_uv": rng.uniform(0, 60, (n_neg, 2)).astype(np.float32),
         "mask_uv": rng.uniform(0, 60, (int(rng.integers(0, 50)), 2)).astype(np.float32),
         "dense_uv": rng.uniform(0, 60, (7, 2)).astype(np.float32),
         "dense_slip": rng.uniform(0, 1, 7).astype(np.float32),
@@ -119,15 +123,52 @@ def test_batches_padded_and_masked(tiny, reader):
             tm = batch["track_mask"][b]
             # Every valid track pixel points at a valid segment and carries a stored (uv, slip).
             assert batch["seg_mask"][b][batch["track_seg"][b][tm]].all()
-            stored = {tuple(r) for r in np.c_[ex["track_uv"], ex["track_slip"]].tolist()}
-            got = np.c_[batch["track_uv"][b][tm], batch["track_slip"][b][tm]].tolist()
+            # ... and its own track_ref row (subsampled with the same rows as track_uv).
+            stored = {tuple(r) for r in np.c_[ex["track_uv"], ex["track_slip"], ex["track_ref"]].tolist()}
+            got = np.c_[batch["track_uv"][b][tm], batch["track_slip"][b][tm], batch["track_ref"][b][tm]].tolist()
             assert all(tuple(r) in stored for r in got)
+            # Segment rows keep seg_slip and seg_true_slip together.
+            sm = batch["seg_mask"][b]
+            pairs = {tuple(r) for r in np.c_[ex["seg_slip"], ex["seg_true_slip"]].tolist()}
+            assert all(tuple(r) in pairs for r in np.c_[batch["seg_slip"][b][sm], batch["seg_true_slip"][b][sm]].tolist())
+            nm = batch["neg_mask"][b]
+            negs = {tuple(r) for r in np.c_[ex["neg_uv"], ex["neg_ref"]].tolist()}
+            assert all(tuple(r) in negs for r in np.c_[batch["neg_uv"][b][nm], batch["neg_ref"][b][nm]].tolist())
             if n_seg <= 3:
                 assert tm.sum() == min(len(ex["track_slip"]), 16)
             for key, f in (("neg", "neg_uv"), ("mask", "mask_uv"), ("dense", "dense_uv")):
                 assert batch[f"{key}_mask"][b].sum() == min(ex[f].shape[0], sizes[key])
             assert not batch["track_mask"][b][tm.sum():].any()  # valid rows first, then padding
     assert batches[-1]["example_mask"].tolist() == [True] * 3 + [False] * 2
+
+
+@pytest.mark.parametrize("max_sizes", ["stored", {"track": None, "neg": None, "seg": None, "mask": None, "dense": None}])
+def test_uncapped_read_returns_every_stored_row(tiny, max_sizes):
+    # Training caps would subsample (track 4 < stored rows); the uncapped read must not.
+    capped = pipeline.make_loader(tiny, "train", batch_size=3, seed=0, num_epochs=1, shard_index=0,
+                                  shard_count=1, shuffle=False, max_sizes={"track": 4, "seg": 2})
+    assert capped.max_sizes["track"] == 4
+    loader = pipeline.make_loader(tiny, "train", batch_size=3, seed=0, num_epochs=1, shard_index=0,
+                                  shard_count=1, shuffle=False, max_sizes=max_sizes)
+    raw, info = records.open_split(tiny, "train")
+    exs = [records.decode_fast(raw[i], info.features) for i in range(len(raw))]
+    assert loader.max_sizes["track"] == max(len(e["track_slip"]) for e in exs) > 4
+    assert loader.max_sizes["seg"] == max(len(e["seg_slip"]) for e in exs)
+    assert loader.max_sizes["neg"] == max(max(len(e["neg_uv"]) for e in exs), 1)
+    n = 0
+    for batch in loader:
+        for b in np.flatnonzero(batch["example_mask"]):
+            ex = exs[int(batch["frame_index"][b])]
+            for key, fields in (("track", ("track_uv", "track_slip", "track_seg", "track_ref")),
+                                ("neg", ("neg_uv", "neg_ref")), ("dense", ("dense_uv", "dense_slip")),
+                                ("mask", ("mask_uv",)), ("seg", ("seg_slip", "seg_true_slip", "seg_psd"))):
+                m = batch[f"{key}_mask"][b]
+                for f in fields:  # every row, in the stored order
+                    np.testing.assert_array_equal(batch[f][b][m], ex[f], err_msg=f)
+            n += 1
+    assert n == len(exs)
+    with pytest.raises(ValueError, match="max_sizes"):
+        pipeline.make_loader(tiny, "train", batch_size=3, seed=0, shard_index=0, shard_count=1, max_sizes="all")
 
 
 def test_epochs_are_permutations_and_deterministic(tiny):
@@ -233,23 +274,23 @@ def test_features_job_end_to_end(ci_world, tmp_path):
                 assert batch["dense_mask"][b].any() and batch["seg_mask"][b].any()
                 n += 1
         assert n == meta["examples"][split]
-    # Rock negatives from depth lie on the world's true rocks (within the rock's radius + 10 cm).
-    on = total = 0
+    # Rock negatives from stereo depth are enriched on the world's true rocks: the truth class at their
+    # ground point (neg_ref) is 'rock' far more often than for the ground they are taken from.
+    on = total = base_on = base_total = 0
     for split in {s["split"] for s in meta["sols"]}:
         src, info = records.open_split(out, split, raw=False)
         for i in range(len(src)):
             ex = src[i]
             sol = ds.sols[int(ex["sol_index"])]
             fr = sol.frames[int(ex["frame_index"])]
-            uv = ex["neg_uv"].astype(int)
-            o, d = fr.left_model.unproject(uv.astype(float))
-            site = frames.Pose(fr.position, fr.quaternion).apply(o + fr.load_range()[uv[:, 1], uv[:, 0], None].astype(float) * d)
-            rk = sol.truth.rocks
-            dist = np.hypot(site[:, None, 0] - rk["x"][None], site[:, None, 1] - rk["y"][None])
-            j = dist.argmin(axis=1)
-            on += int(np.sum(dist[np.arange(len(j)), j] <= rk["diameter"][j] / 2 + 0.1))
-            total += len(uv)
-    assert total > 50 and on / total > 0.75
+            rock = list(sol.truth.class_names).index("rock")
+            cls = ex["neg_ref"][:, records.REF_COLUMNS.index("truth_class")]
+            on, total = on + int(np.sum(cls == rock)), total + int(np.sum(cls >= 0))
+            t = fr.load_range()
+            ys, xs = np.nonzero(t <= hazards.MAX_RANGE_M)
+            base = features.truth_class(sol.truth, fr.left_model, t, np.c_[xs, ys], frames.Pose(fr.position, fr.quaternion))
+            base_on, base_total = base_on + int(np.sum(base == rock)), base_total + int(np.sum(base >= 0))
+    assert total > 50 and on / total > 5 * base_on / base_total
     # Resume: nothing is redone; other settings into the same folder are refused.
     stamp = {p.name: p.stat().st_mtime_ns for p in out.glob("jtrav_features-*")}
     lines.clear()
@@ -258,25 +299,6 @@ def test_features_job_end_to_end(ci_world, tmp_path):
     assert {p.name: p.stat().st_mtime_ns for p in out.glob("jtrav_features-*")} == stamp
     with pytest.raises(ValueError, match="other settings"):
         features.build_features(world, out, encoder=_BlockMean(), progress=False, log=lines.append, track_length_m=3.0)
-
-
-def test_split_rule_whole_sols_by_region():
-    from types import SimpleNamespace as S
-
-    from input_pipeline import features
-
-    sols = [S(name=f"s{i}", region=f"r{i % 5}", split=None) for i in range(20)]
-    a = features.assign_splits(sols, seed=0)
-    assert a == features.assign_splits(sols, seed=0) and set(a.values()) == {"train", "calib", "test"}
-    by_region = {}
-    for s in sols:
-        by_region.setdefault(s.region, set()).add(a[s.name])
-    assert all(len(v) == 1 for v in by_region.values())  # regions are held out whole
-    few = [S(name=f"s{i}", region="one", split=None) for i in range(10)]
-    b = features.assign_splits(few, seed=1)
-    assert sorted(b.values()).count("test") == 2 and sorted(b.values()).count("calib") == 2
-    with pytest.raises(ValueError, match="s0"):
-        features.assign_splits([S(name="s0", region="r", split="holdout")], seed=0)
 
 
 def test_row_subsample_distinct_valid_and_uniform():

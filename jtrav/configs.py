@@ -136,6 +136,7 @@ def apply_overrides(config: ml_collections.ConfigDict, overrides: list[str]) -> 
             raise ConfigError(f"{arg}: missing value (--config.KEY=VALUE)")
         items.append((key, value))
         i += 1
+    updates = []  # every override is checked before any is applied
     for key, value in items:
         *parents, leaf = key.split(".")
         node, path = config, []
@@ -151,9 +152,11 @@ def apply_overrides(config: ml_collections.ConfigDict, overrides: list[str]) -> 
         if leaf not in node:
             raise _unknown(key, leaf, node)
         try:
-            node[leaf] = _parse_value(value, node[leaf])
+            updates.append((node, leaf, _parse_value(value, node[leaf])))
         except (ValueError, TypeError) as e:
             raise ConfigError(f"--config.{key}={value}: {e}") from e
+    for node, leaf, value in updates:
+        node[leaf] = value
     return config
 
 

@@ -1,7 +1,9 @@
 """Evaluation figures (matplotlib, PNG): hazard overlays on held-out frames, ROC and PR curves.
 
 The overlay follows the layout of the paper's Fig. 4: the NavCam image, the wheel tracks coloured
-by measured slip (rock negatives marked), and the predicted hazard (traversability) heat map.
+by measured slip (rock negatives marked), and the predicted hazard (traversability) heat map; a
+fourth panel shows where the image-row prior alarms. The ROC / PR figure draws the model beside
+every reference predictor of `jtrav.references` on the same pixels.
 """
 
 import json
@@ -16,25 +18,35 @@ import numpy as np  # noqa: E402
 from sklearn.metrics import precision_recall_curve, roc_curve  # noqa: E402
 
 
-def roc_pr(path, score_N, unsafe_N, *, threshold, title=""):
-    """ROC and PR curves side by side, the operating point (the calib threshold) marked."""
-    fig, (a, b) = plt.subplots(1, 2, figsize=(9, 4))
-    if 0 < unsafe_N.sum() < unsafe_N.size:
+def roc_pr(path, curves, *, title=""):
+    """ROC and PR curves of the model beside the reference predictors, each operating point (its
+    calib threshold) marked. `curves`: {name: (score_N, unsafe_N, threshold or None)}, high = unsafe."""
+    fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4.6))
+    chance = None
+    for i, (name, (score_N, unsafe_N, threshold)) in enumerate(curves.items()):
+        unsafe_N = np.asarray(unsafe_N, bool)
+        if not 0 < unsafe_N.sum() < unsafe_N.size:
+            continue
+        chance = unsafe_N.mean()
         fpr, tpr, _ = roc_curve(unsafe_N, score_N)
         prec, rec, _ = precision_recall_curve(unsafe_N, score_N)
-        alarm = score_N >= threshold
-        tp, fp = np.sum(alarm & unsafe_N), np.sum(alarm & ~unsafe_N)
-        a.plot(fpr, tpr, lw=1.5)
-        a.plot([fp / max((~unsafe_N).sum(), 1)], [tp / max(unsafe_N.sum(), 1)], "ro", label="threshold")
-        b.plot(rec, prec, lw=1.5)
-        if tp + fp:
-            b.plot([tp / unsafe_N.sum()], [tp / (tp + fp)], "ro", label="threshold")
-        b.axhline(unsafe_N.mean(), ls=":", c="grey", label="chance")
+        auc = np.trapezoid(tpr, fpr)
+        style = dict(lw=2.2, c="k", zorder=5) if name == "model" else dict(lw=1.1, c=f"C{i}", ls="--" if i % 2 else "-")
+        a.plot(fpr, tpr, label=f"{name} (AUROC {auc:.3f})", **style)
+        b.plot(rec, prec, label=name, **style)
+        if threshold is not None:
+            alarm = score_N >= threshold
+            tp, fp = np.sum(alarm & unsafe_N), np.sum(alarm & ~unsafe_N)
+            a.plot([fp / (~unsafe_N).sum()], [tp / unsafe_N.sum()], "o", c=style["c"], ms=4)
+            if tp + fp:
+                b.plot([tp / unsafe_N.sum()], [tp / (tp + fp)], "o", c=style["c"], ms=4)
+    if chance is not None:
+        b.axhline(chance, ls=":", c="grey", label="chance")
     a.plot([0, 1], [0, 1], ls=":", c="grey")
     a.set(xlabel="false positive rate", ylabel="true positive rate", title=f"ROC {title}")
-    b.set(xlabel="recall", ylabel="precision", title=f"precision-recall {title}", ylim=(0, 1.02))
-    for ax in (a, b):
-        ax.legend(loc="lower right" if ax is a else "upper right", fontsize=8)
+    b.set(xlabel="recall", ylabel="precision", title="precision-recall (dots: calib thresholds)", ylim=(0, 1.02))
+    a.legend(loc="lower right", fontsize=7)
+    b.legend(loc="upper right", fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -56,13 +68,17 @@ def _raw_image(source, ex):
         return None, None
 
 
-def hazard_overlays(path, model, examples, source, *, width, slip_threshold, alarm_threshold):
+def hazard_overlays(path, model, examples, source, *, width, slip_threshold, alarm_threshold, row_prior=None,
+                    model_auroc=None):
     """One row per example: image | tracks by slip + rocks | hazard heat map over the image
-    (colour scale 0 .. twice the alarm threshold, so alarmed pixels are the upper half)."""
+    (colour scale 0 .. twice the alarm threshold, so alarmed pixels are the upper half; the alarm
+    contour drawn) | the image-row prior with its own alarm region (`row_prior`: the protocol row of
+    the `row` reference: sign, threshold, auroc), so one sees whether the model beats it."""
     if not examples:
         return
     hazard = jax.jit(lambda f, hw: model.hazard_image(f, hw)[0], static_argnums=1)
-    fig, axes = plt.subplots(len(examples), 3, figsize=(13, 3.4 * len(examples)), squeeze=False)
+    ncol = 4 if row_prior and row_prior.get("threshold") is not None else 3
+    fig, axes = plt.subplots(len(examples), ncol, figsize=(4.4 * ncol, 3.4 * len(examples)), squeeze=False)
     for row, ex in zip(axes, examples):
         h, w = (int(v) for v in ex["image_hw"])
         out_hw = (max(1, round(h * width / w)), width)
@@ -87,8 +103,21 @@ def hazard_overlays(path, model, examples, source, *, width, slip_threshold, ala
         fig.colorbar(sc, ax=row[1], fraction=0.035, label="slip")
         hm = row[2].imshow(haz, cmap="inferno", alpha=0.6, extent=extent, vmin=0,
                            vmax=max(2 * alarm_threshold, 1e-3))
-        row[2].set_title(f"predicted hazard max(q90 - q10, q50); alarm >= {alarm_threshold:.3f}", fontsize=9)
+        ys = (np.arange(out_hw[0]) + 0.5) * h / out_hw[0] - 0.5
+        xs = (np.arange(out_hw[1]) + 0.5) * w / out_hw[1] - 0.5
+        if haz.min() < alarm_threshold <= haz.max():
+            row[2].contour(xs, ys, haz, levels=[alarm_threshold], colors="cyan", linewidths=0.8)
+        auc = "" if model_auroc is None else f", AUROC {model_auroc:.3f}"
+        row[2].set_title(f"model hazard max(q90 - q10, q50){auc}; cyan: alarm >= {alarm_threshold:.3f}", fontsize=8)
         fig.colorbar(hm, ax=row[2], fraction=0.035)
+        if ncol == 4:
+            # the row prior at each pixel: its row / image height, in the direction chosen on calib
+            prior = row_prior["sign"] * np.repeat((ys / h)[:, None], out_hw[1], 1)
+            alarm = (prior >= row_prior["threshold"]).astype(float)
+            row[3].imshow(np.ma.masked_equal(alarm, 0), cmap="autumn", alpha=0.45, extent=extent, vmin=0, vmax=1)
+            ra = row_prior.get("auroc")
+            row[3].set_title(f"image-row prior: alarm where it fires (AUROC "
+                             f"{'n/a' if ra is None else f'{ra:.3f}'})", fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)

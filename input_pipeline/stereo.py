@@ -33,6 +33,7 @@ from jtrav.deploy.cahvore import CameraModel
 
 BANDS_M = ((0.0, 3.0), (3.0, 6.0), (6.0, 10.0), (10.0, 20.0), (20.0, 40.0))
 MAP_RANGE_M = 10.0
+SGBM_KEYS = ("min_range_m", "block_size", "num_disparities", "uniqueness", "speckle_window", "speckle_range", "mode")
 
 
 # ---------------------------------------------------------------- linearisation
@@ -175,7 +176,7 @@ def rectify_images(left_HxW: np.ndarray, right_HxW: np.ndarray, rect: Rectificat
 # ---------------------------------------------------------------- matching
 def sgbm_settings(width: int, focal_px: float, baseline_m: float, *, min_range_m: float = 1.5,
                   block_size: int | None = None, num_disparities: int | None = None, uniqueness: int = 10,
-                  speckle_window: int | None = None, speckle_range: int = 2, mode: str = "sgbm") -> dict:
+                  speckle_window: int | None = None, speckle_range: int = 2, mode: str = "3way") -> dict:
     """SGBM parameters for a rectified image `width` wide (keyword names of cv2.StereoSGBM_create).
 
     numDisparities covers ranges down to min_range_m (f B / min_range_m, rounded up to 16);
@@ -213,24 +214,59 @@ def _sgbm(left8, right8, params):
     return d
 
 
+LR_CHECKS = ("two_pass", "opencv", None)
+
+
 def disparity(left8_RxC, right8_RxC, *, valid_left_RxC=None, valid_right_RxC=None, params: dict,
-              lr_max_diff_px: float | None = 1.0, min_texture: float = 0.0):
-    """Left-image disparity (pixels, NaN: invalid) of a rectified 8-bit pair, left-right checked."""
+              lr_check: str | None = "two_pass", lr_max_diff_px: float = 1.0, second_pass: str = "rotated",
+              fuse: str = "mean", min_texture: float = 0.0):
+    """Left-image disparity (pixels, NaN: invalid) of a rectified 8-bit pair, left-right checked.
+
+    lr_check "two_pass": a second SGBM run matches the right image against the left one (the pair
+    mirrored left-right, so OpenCV's left-image matcher serves; second_pass "rotated" also mirrors
+    the rows, "mirrored" does not), and a left pixel is kept where its disparity and the right
+    image's disparity at its match (linearly interpolated) differ by at most lr_max_diff_px; fuse
+    "mean" returns the mean of the two, "left" the left-to-right one.
+    Why "rotated" + "mean": SGBM aggregates along paths that run one way down the image only (5 of
+    the 8 directions in MODE_SGBM, 3 in MODE_SGBM_3WAY), which biases the disparity of a ground
+    plane (disparity growing down the image) toward the rows above; turning the pair upside down
+    for the second pass gives it the opposite bias, and the mean cancels it (measured in
+    docs/labels.md, "Stereo range").
+    "opencv": OpenCV's own check (disp12MaxDiff), whose right disparities come from the same cost
+    volume as the left ones (one pass, cheaper, not an independent match); None: no check.
+    """
+    if lr_check not in LR_CHECKS:
+        raise ValueError(f"lr_check must be one of {LR_CHECKS}, got {lr_check!r}")
+    if not (np.isfinite(lr_max_diff_px) and lr_max_diff_px >= 0):
+        raise ValueError(f"lr_max_diff_px must be a non-negative number, got {lr_max_diff_px!r}")
+    if second_pass not in ("rotated", "mirrored"):
+        raise ValueError(f"second_pass must be 'rotated' or 'mirrored', got {second_pass!r}")
+    if fuse not in ("mean", "left"):
+        raise ValueError(f"fuse must be 'mean' or 'left', got {fuse!r}")
+    if lr_check == "opencv":
+        params = dict(params, disp12MaxDiff=max(int(np.floor(lr_max_diff_px)), 0))
     dl = _sgbm(left8_RxC, right8_RxC, params)
     rows, cols = np.indices(dl.shape)
-    xr = np.rint(cols - np.nan_to_num(dl, nan=0.0)).astype(np.int64)
-    inside = (xr >= 0) & (xr < dl.shape[1])
-    xr = np.clip(xr, 0, dl.shape[1] - 1)
-    bad = ~inside
+    width = dl.shape[1]
+    xf = cols - np.nan_to_num(dl, nan=0.0)         # the match in the right image
+    xn = np.clip(np.rint(xf).astype(np.int64), 0, width - 1)
+    bad = ~((xf >= -0.5) & (xf <= width - 0.5))
     if valid_left_RxC is not None:
         bad |= ~valid_left_RxC
     if valid_right_RxC is not None:
-        bad |= ~valid_right_RxC[rows, xr]
-    if lr_max_diff_px is not None:
-        # right-to-left: the mirrored right image matched against the mirrored left one
-        dr = _sgbm(np.ascontiguousarray(right8_RxC[:, ::-1]), np.ascontiguousarray(left8_RxC[:, ::-1]), params)[:, ::-1]
+        bad |= ~valid_right_RxC[rows, xn]
+    if lr_check == "two_pass":
+        rows_step = -1 if second_pass == "rotated" else 1
+        flip = lambda im: np.ascontiguousarray(im[::rows_step, ::-1])  # noqa: E731
+        dr = flip(_sgbm(flip(right8_RxC), flip(left8_RxC), params))
+        x0 = np.clip(np.floor(xf).astype(np.int64), 0, width - 2)
+        fx = np.clip(xf - x0, 0.0, 1.0)
+        at = dr[rows, x0] * (1 - fx) + dr[rows, x0 + 1] * fx
+        at = np.where(np.isfinite(at), at, dr[rows, xn])     # a neighbour invalid: the nearest one
         with np.errstate(invalid="ignore"):
-            bad |= ~(np.abs(dl - dr[rows, xr]) <= lr_max_diff_px)
+            bad |= ~(np.abs(dl - at) <= lr_max_diff_px)
+        if fuse == "mean":
+            dl = 0.5 * (dl + at)
     if min_texture > 0:
         bs = params["blockSize"]
         im = left8_RxC.astype(np.float32)
@@ -238,7 +274,7 @@ def disparity(left8_RxC, right8_RxC, *, valid_left_RxC=None, valid_right_RxC=Non
         sd = np.sqrt(np.maximum(cv2.blur(im * im, (bs, bs)) - mean * mean, 0))
         bad |= sd < min_texture
     dl[bad] = np.nan
-    return dl
+    return dl.astype(np.float32)
 
 
 # ---------------------------------------------------------------- range
@@ -285,23 +321,29 @@ def _sample_back(d_RxC, back_HxWx2):
 
 
 def stereo_range(left_HxW, right_HxW, left_model: CameraModel, right_model: CameraModel, *, bits=None,
-                 min_range_m: float = 1.5, max_range_m: float = 40.0, lr_max_diff_px: float | None = 1.0,
+                 min_range_m: float = 1.5, max_range_m: float = 40.0, lr_check: str | None = "two_pass",
+                 lr_max_diff_px: float = 1.0, second_pass: str = "rotated", fuse: str = "mean",
                  min_texture: float = 0.0, scale: float = 1.0, max_angle_deg: float = 50.0,
                  **sgbm_options) -> np.ndarray:
     """Range of every left pixel (metres along `left_model.unproject`, float32, NaN: invalid).
 
     left_HxW, right_HxW: the raw pair (uint8, or uint16 holding `bits`-bit values; bits=None reads
     8 from uint8 and 12 from uint16 up to 4095); the models must have the images' width and height.
-    NaN where the left-right check fails (disparities differ by more than lr_max_diff_px; None
-    turns the check off), SGBM finds no unique match, the match leaves the right image, the block
+    NaN where the left-right check fails (disparities differ by more than lr_max_diff_px; lr_check
+    second_pass and fuse as in `disparity`), SGBM finds no unique match, the match leaves the right image, the block
     has less than `min_texture` DN (8-bit) standard deviation, or the range is outside
     [min_range_m, max_range_m]. sgbm_options go to `sgbm_settings` (block_size, num_disparities,
     uniqueness, speckle_window, speckle_range, mode).
     """
+    unknown = sorted(set(sgbm_options) - set(SGBM_KEYS))
+    if unknown:
+        raise ValueError(f"unknown stereo option {unknown[0]!r}; SGBM options are {SGBM_KEYS[1:]}")
     _check_model("left_model", left_model)
     _check_model("right_model", right_model)
     for name, img, m in (("left", left_HxW, left_model), ("right", right_HxW, right_model)):
         shape = np.shape(img)
+        if len(shape) != 2:
+            raise ValueError(f"{name} must be a 2-D grayscale image, got shape {shape}")
         if shape != (m.height, m.width):
             raise ValueError(f"{name} image is {shape} but {name}_model is {m.height} x {m.width} (lines x samples)")
     if not (0 < min_range_m < max_range_m):
@@ -310,8 +352,8 @@ def stereo_range(left_HxW, right_HxW, left_model: CameraModel, right_model: Came
     rect = rectify_models(left_model, right_model, scale=scale, max_angle_deg=max_angle_deg)
     lr, rr, vl, vr = rectify_images(l8, r8, rect)
     params = sgbm_settings(rect.left.width, rect.focal_px, rect.baseline_m, min_range_m=min_range_m, **sgbm_options)
-    d = disparity(lr, rr, valid_left_RxC=vl, valid_right_RxC=vr, params=params, lr_max_diff_px=lr_max_diff_px,
-                  min_texture=min_texture)
+    d = disparity(lr, rr, valid_left_RxC=vl, valid_right_RxC=vr, params=params, lr_check=lr_check,
+                  lr_max_diff_px=lr_max_diff_px, second_pass=second_pass, fuse=fuse, min_texture=min_texture)
     d_hw = _sample_back(d, rect.back_HxWx2)
     with np.errstate(divide="ignore", invalid="ignore"):
         rng = rect.focal_px * rect.baseline_m / d_hw * rect.range_scale_HxW + rect.range_offset_HxW
@@ -324,7 +366,8 @@ def quality(range_HxW, truth_HxW, *, bands_m=BANDS_M) -> list[dict]:
     """Stereo against truth range, one row per truth range band, and a last row for pixels with no truth.
 
     Rows: band, lo_m, hi_m, n_truth (pixels with truth in the band), valid_fraction (of those with a
-    finite stereo range), median_abs_error_m, p90_abs_error_m, median_rel_error (|s - t| / t).
+    finite stereo range), median_abs_error_m, p90_abs_error_m, median_rel_error (|s - t| / t),
+    median_error_m (signed, s - t: a bias).
     The 'no truth' row counts stereo ranges where truth has none (sky): n_truth is the number of
     such pixels, valid_fraction the share of them with a (false) stereo range. Arrays of any
     matching shape (stack many images to pool them).
@@ -340,27 +383,30 @@ def quality(range_HxW, truth_HxW, *, bands_m=BANDS_M) -> list[dict]:
         with np.errstate(invalid="ignore"):
             inb = np.isfinite(t) & (t >= lo) & (t < hi)
         both = inb & np.isfinite(s)
-        err = np.abs(s[both] - t[both])
+        signed = s[both] - t[both]
+        err = np.abs(signed)
         n = int(inb.sum())
         rows.append(dict(band=f"{lo:g}-{hi:g} m", lo_m=float(lo), hi_m=float(hi), n_truth=n,
                          valid_fraction=float(both.sum() / n) if n else float("nan"),
                          median_abs_error_m=float(np.median(err)) if err.size else float("nan"),
                          p90_abs_error_m=float(np.percentile(err, 90)) if err.size else float("nan"),
-                         median_rel_error=float(np.median(err / t[both])) if err.size else float("nan")))
+                         median_rel_error=float(np.median(err / t[both])) if err.size else float("nan"),
+                         median_error_m=float(np.median(signed)) if err.size else float("nan")))
     none = ~np.isfinite(t)
     n = int(none.sum())
     rows.append(dict(band="no truth", lo_m=float("nan"), hi_m=float("nan"), n_truth=n,
                      valid_fraction=float((none & np.isfinite(s)).sum() / n) if n else float("nan"),
-                     median_abs_error_m=float("nan"), p90_abs_error_m=float("nan"), median_rel_error=float("nan")))
+                     median_abs_error_m=float("nan"), p90_abs_error_m=float("nan"), median_rel_error=float("nan"),
+                     median_error_m=float("nan")))
     return rows
 
 
 def format_quality(rows: list[dict]) -> str:
     """A Markdown table of `quality` rows."""
-    out = ["| truth range | pixels | valid fraction | median abs error (m) | p90 abs error (m) | median rel error |",
-           "| --- | ---: | ---: | ---: | ---: | ---: |"]
+    out = ["| truth range | pixels | valid fraction | median abs error (m) | p90 abs error (m) | median rel error "
+           "| median signed error (m) |", "| --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
     for r in rows:
         f = lambda v, p: "-" if not np.isfinite(v) else f"{v:.{p}f}"  # noqa: E731
         out.append(f"| {r['band']} | {r['n_truth']} | {f(r['valid_fraction'], 3)} | {f(r['median_abs_error_m'], 3)} | "
-                   f"{f(r['p90_abs_error_m'], 3)} | {f(r['median_rel_error'], 3)} |")
+                   f"{f(r['p90_abs_error_m'], 3)} | {f(r['median_rel_error'], 3)} | {f(r['median_error_m'], 3)} |")
     return "\n".join(out)

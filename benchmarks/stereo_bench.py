@@ -1,0 +1,74 @@
+"""Stereo range against the simulator's truth range, by range band, and its time per image pair.
+
+    python launch.py simulate --out /tmp/stereo/ci --preset ci --seed 0
+    python benchmarks/stereo_bench.py /tmp/stereo/ci [--max-frames N] [--option KEY=VALUE ...]
+
+Runs `input_pipeline.stereo.stereo_range` on every frame of every sol of a synthetic dataset
+(options as keyword arguments, e.g. `--option block_size=7 --option mode=hh`), pools all pixels,
+and prints the `stereo.quality` table against `truth/range` and the time per pair (median over
+the pairs after the first, which also builds the cached rectification maps; reading the PNGs is
+not timed).
+"""
+
+import argparse
+import ast
+import pathlib
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
+
+from input_pipeline import m2020, stereo  # noqa: E402
+
+
+def _option(text):
+    key, sep, value = text.partition("=")
+    if not sep or not key.isidentifier():
+        raise argparse.ArgumentTypeError(f"--option must be KEY=VALUE, got {text!r}")
+    try:
+        return key, ast.literal_eval(value)
+    except (ValueError, SyntaxError):
+        return key, value      # a bare word, e.g. mode=hh
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("data", type=pathlib.Path, help="a synthetic dataset folder (launch.py simulate --out)")
+    ap.add_argument("--max-frames", type=int, default=None, help="stop after this many pairs")
+    ap.add_argument("--option", type=_option, action="append", default=[], help="KEY=VALUE for stereo_range")
+    args = ap.parse_args(argv)
+    opts = dict(args.option)
+    ds = m2020.open_dataset(args.data)
+    ranges, truths, seconds = [], [], []
+    shape = None
+    for sol in ds.sols:
+        if sol.truth is None:
+            sys.exit(f"{args.data}: sol {sol.name} has no truth/ (stereo_bench needs a synthetic dataset)")
+        for fr in sol.frames:
+            if args.max_frames is not None and len(seconds) >= args.max_frames:
+                break
+            left, right = fr.load_left(), fr.load_right()
+            t0 = time.perf_counter()
+            r = stereo.stereo_range(left, right, fr.left_model, fr.right_model, **opts)
+            seconds.append(time.perf_counter() - t0)
+            ranges.append(r)
+            truths.append(fr.load_range())
+            shape = left.shape
+    if not seconds:
+        sys.exit(f"{args.data}: no frames")
+    rect = stereo.rectify_models(fr.left_model, fr.right_model, **{k: opts[k] for k in ("scale", "max_angle_deg")
+                                                                    if k in opts})
+    params = stereo.sgbm_settings(rect.left.width, rect.focal_px, rect.baseline_m,
+                                  **{k: v for k, v in opts.items() if k in stereo.SGBM_KEYS})
+    later = seconds[1:] or seconds
+    print(f"{args.data}: {len(seconds)} pairs of {shape[1]} x {shape[0]}; rectified {rect.left.width} x "
+          f"{rect.left.height}, f {rect.focal_px:.1f} px, baseline {rect.baseline_m:.4f} m; options {opts or 'default'}")
+    print("SGBM: " + ", ".join(f"{k}={v}" for k, v in params.items()))
+    print(f"time per pair: median {np.median(later):.4f} s, first {seconds[0]:.4f} s (builds the maps)")
+    print(stereo.format_quality(stereo.quality(np.stack(ranges), np.stack(truths))))
+
+
+if __name__ == "__main__":
+    main()

@@ -213,7 +213,7 @@ def test_table_lists_model_and_references_with_intervals(preds):
     m = je.json_safe({**_metrics(test, calib), "encoder": "x", "data_dir": "d", "split": "test"})
     json.dumps(m, allow_nan=False)
     text = je.format_table(m)
-    for s in ("protocol", "slip only", "rocks (", "model - best trivial", "ceiling", "terrain_lookup",
+    for s in ("protocol", "slip only", "rocks (", "paired differences", "best trivial = ", "ceiling", "terrain_lookup",
               "calibration", "AUROC", "max-F1", "["):
         assert s in text, s
 

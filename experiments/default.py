@@ -46,9 +46,13 @@ def get_config(arg=None):
     c.stage2 = dict(steps=200, lr=3e-3, warmup_steps=20, final_lr_frac=0.02, weight_decay=0.0,
                     grad_clip=1.0, b1=0.9, b2=0.999)
 
-    # Evaluation reads more rows per image than training (no mask rows: they are not scored).
+    # Evaluation scores every stored pixel (uncapped=True); max_sizes are the caps of a pipeline
+    # without an uncapped read. rock_band_m: rocks are scored against driven ground at the same
+    # stereo range, 3-5 m, the middle of the ~1.5-7.5 m the tracks of the 6 m drive cover (fixed
+    # from that geometry before any run). Intervals: 95% over n_boot resamples of the test sols.
     c.eval = dict(unsafe_quantile=0.9, num_figures=3, hazard_width=320, batch_size=8,
-                  max_sizes=dict(track=1024, seg=8, neg=256, mask=1, dense=1024))
+                  max_sizes=dict(track=1024, seg=8, neg=256, mask=1, dense=1024),
+                  uncapped=True, rock_band_m=(3.0, 5.0), n_boot=1000, boot_seed=0, q50_bands=5)
 
     if arg == "fake":
         c.data.source = "fake"

@@ -7,7 +7,8 @@ Runs `input_pipeline.stereo.stereo_range` on every frame of every sol of a synth
 (options as keyword arguments, e.g. `--option block_size=7 --option mode=hh`), pools all pixels,
 and prints the `stereo.quality` table against `truth/range` and the time per pair (median over
 the pairs after the first, which also builds the cached rectification maps; reading the PNGs is
-not timed).
+not timed), as wall-clock and as CPU time of the process (all threads: the better figure on a
+busy machine). `--threads N` sets OpenCV's thread count.
 """
 
 import argparse
@@ -16,6 +17,7 @@ import pathlib
 import sys
 import time
 
+import cv2
 import numpy as np
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
@@ -38,10 +40,13 @@ def main(argv=None):
     ap.add_argument("data", type=pathlib.Path, help="a synthetic dataset folder (launch.py simulate --out)")
     ap.add_argument("--max-frames", type=int, default=None, help="stop after this many pairs")
     ap.add_argument("--option", type=_option, action="append", default=[], help="KEY=VALUE for stereo_range")
+    ap.add_argument("--threads", type=int, default=None, help="cv2.setNumThreads (default: OpenCV's choice)")
     args = ap.parse_args(argv)
+    if args.threads is not None:
+        cv2.setNumThreads(args.threads)
     opts = dict(args.option)
     ds = m2020.open_dataset(args.data)
-    ranges, truths, seconds = [], [], []
+    ranges, truths, seconds, cpu = [], [], [], []
     shape = None
     for sol in ds.sols:
         if sol.truth is None:
@@ -50,9 +55,10 @@ def main(argv=None):
             if args.max_frames is not None and len(seconds) >= args.max_frames:
                 break
             left, right = fr.load_left(), fr.load_right()
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             r = stereo.stereo_range(left, right, fr.left_model, fr.right_model, **opts)
             seconds.append(time.perf_counter() - t0)
+            cpu.append(time.process_time() - c0)
             ranges.append(r)
             truths.append(fr.load_range())
             shape = left.shape
@@ -62,11 +68,12 @@ def main(argv=None):
                                                                     if k in opts})
     params = stereo.sgbm_settings(rect.left.width, rect.focal_px, rect.baseline_m,
                                   **{k: v for k, v in opts.items() if k in stereo.SGBM_KEYS})
-    later = seconds[1:] or seconds
+    later, later_cpu = seconds[1:] or seconds, cpu[1:] or cpu
     print(f"{args.data}: {len(seconds)} pairs of {shape[1]} x {shape[0]}; rectified {rect.left.width} x "
           f"{rect.left.height}, f {rect.focal_px:.1f} px, baseline {rect.baseline_m:.4f} m; options {opts or 'default'}")
     print("SGBM: " + ", ".join(f"{k}={v}" for k, v in params.items()))
-    print(f"time per pair: median {np.median(later):.4f} s, first {seconds[0]:.4f} s (builds the maps)")
+    print(f"time per pair: median {np.median(later):.4f} s wall, {np.median(later_cpu):.4f} s CPU (all threads; "
+          f"OpenCV threads {cv2.getNumThreads()}); first pair {seconds[0]:.4f} s wall (builds the maps)")
     print(stereo.format_quality(stereo.quality(np.stack(ranges), np.stack(truths))))
 
 

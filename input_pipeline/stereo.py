@@ -218,7 +218,7 @@ LR_CHECKS = ("two_pass", "opencv", None)
 
 
 def disparity(left8_RxC, right8_RxC, *, valid_left_RxC=None, valid_right_RxC=None, params: dict,
-              lr_check: str | None = "two_pass", lr_max_diff_px: float = 1.0, second_pass: str = "rotated",
+              lr_check: str | None = "two_pass", lr_max_diff_px: float | None = 1.0, second_pass: str = "rotated",
               fuse: str = "mean", min_texture: float = 0.0):
     """Left-image disparity (pixels, NaN: invalid) of a rectified 8-bit pair, left-right checked.
 
@@ -233,11 +233,15 @@ def disparity(left8_RxC, right8_RxC, *, valid_left_RxC=None, valid_right_RxC=Non
     for the second pass gives it the opposite bias, and the mean cancels it (measured in
     docs/labels.md, "Stereo range").
     "opencv": OpenCV's own check (disp12MaxDiff), whose right disparities come from the same cost
-    volume as the left ones (one pass, cheaper, not an independent match); None: no check.
+    volume as the left ones (one pass, cheaper, not an independent match; measured to reject
+    almost nothing); None (or lr_max_diff_px=None): no check.
     """
     if lr_check not in LR_CHECKS:
         raise ValueError(f"lr_check must be one of {LR_CHECKS}, got {lr_check!r}")
-    if not (np.isfinite(lr_max_diff_px) and lr_max_diff_px >= 0):
+    if lr_max_diff_px is None:       # the first version's way of turning the check off
+        lr_check, lr_max_diff_px = None, 1.0
+    if isinstance(lr_max_diff_px, bool) or not isinstance(lr_max_diff_px, (int, float, np.number)) or not (
+            np.isfinite(lr_max_diff_px) and lr_max_diff_px >= 0):
         raise ValueError(f"lr_max_diff_px must be a non-negative number, got {lr_max_diff_px!r}")
     if second_pass not in ("rotated", "mirrored"):
         raise ValueError(f"second_pass must be 'rotated' or 'mirrored', got {second_pass!r}")
@@ -322,7 +326,7 @@ def _sample_back(d_RxC, back_HxWx2):
 
 def stereo_range(left_HxW, right_HxW, left_model: CameraModel, right_model: CameraModel, *, bits=None,
                  min_range_m: float = 1.5, max_range_m: float = 40.0, lr_check: str | None = "two_pass",
-                 lr_max_diff_px: float = 1.0, second_pass: str = "rotated", fuse: str = "mean",
+                 lr_max_diff_px: float | None = 1.0, second_pass: str = "rotated", fuse: str = "mean",
                  min_texture: float = 0.0, scale: float = 1.0, max_angle_deg: float = 50.0,
                  **sgbm_options) -> np.ndarray:
     """Range of every left pixel (metres along `left_model.unproject`, float32, NaN: invalid).

@@ -184,6 +184,7 @@ def test_left_right_check_removes_an_inconsistent_patch(pair, scene):
     unchecked = stereo.stereo_range(img_l, img_r, left, right, lr_check=None)
     assert np.isfinite(checked[hidden]).mean() < 0.1
     assert wrong(checked) < 0.06 and wrong(unchecked) > 0.1       # measured: 0.031 and 0.152
+    np.testing.assert_array_equal(stereo.stereo_range(img_l, img_r, left, right, lr_max_diff_px=None), unchecked)
 
 
 def test_twelve_bit_input(pair, scene):

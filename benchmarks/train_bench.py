@@ -74,7 +74,7 @@ def bench(name, s, cfg, *, dtype, steps, warmup):
                        image_hw=s["image_hw"], feats_dtype=feats_dtype, **s["sizes"])
     batch["example_mask"][:] = True
     s1 = cfg.stage1
-    loss_fn = functools.partial(ts.stage1_loss, temperature=s1.temperature, gamma=s1.gamma, w_mask=s1.w_mask,
+    loss_fn = functools.partial(ts.stage1_loss, temperature=s1.temperature, mm_logit_scale=s1.mm_logit_scale, w_mask=s1.w_mask,
                                 lambda_mm=s1.lambda_mm)
     tx, sched = ts.make_optimizer(s1, steps=1000)
     state = ts.init_state_on(mesh, tx, {k: pure[k] for k in ("decoder", "proprio")}, {"head": pure["head"]})

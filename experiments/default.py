@@ -38,10 +38,13 @@ def get_config(arg=None):
     c.model = dict(width=128, depth=2, heads=4, mlp_ratio=4, out_dim=64, ref_grid=(16, 16),
                    dropout=0.0, dtype="float32", proprio_hidden=128, head_hidden=64)
 
-    # Stage 1: L_train = (1 - w_mask) L_rank + w_mask L_mask + lambda_mm L_MM
+    # Stage 1: L_train = (1 - w_mask) L_rank + w_mask L_mask + lambda_mm L_MM.
+    # temperature DIVIDES the rank and mask logits (f_i . f_j / temperature); mm_logit_scale
+    # MULTIPLIES the multimodal ones (mm_logit_scale * f_i . z_s = 1 / temperature of L_MM):
+    # a CLIP-style temperature of 0.1 for L_MM is mm_logit_scale=10.
     c.stage1 = dict(steps=400, lr=1e-3, warmup_steps=40, final_lr_frac=0.02, weight_decay=1e-4,
-                    grad_clip=1.0, b1=0.9, b2=0.999, temperature=0.1, gamma=10.0, w_mask=0.05,
-                    lambda_mm=1.0)
+                    grad_clip=1.0, b1=0.9, b2=0.999, temperature=0.1, mm_logit_scale=10.0,
+                    w_mask=0.05, lambda_mm=1.0)
     # Stage 2: pinball loss of the quantile head on the calib sols, decoder frozen
     c.stage2 = dict(steps=200, lr=3e-3, warmup_steps=20, final_lr_frac=0.02, weight_decay=0.0,
                     grad_clip=1.0, b1=0.9, b2=0.999)

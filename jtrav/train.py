@@ -4,7 +4,9 @@
 `workdir/checkpoints/stageN` (model and optimiser state, step, data-iterator position, config),
 logs every `config.log_every` steps to TensorBoard and `metrics.jsonl`, and writes `run.json`
 (encoder, data dir, the training split's 90th-percentile track slip, parameter counts) that
-`evaluate` needs. A non-finite metric stops the run and names the step and the term.
+`evaluate` needs. A non-finite metric stops the run and names the first bad step and the term: metrics are
+summed on the device and read every `log_every` steps, each read checking every step since the
+previous one, and no checkpoint is written before such a check covered it.
 """
 
 import functools
@@ -57,16 +59,27 @@ def restore_params(workdir, stage, *, template, config):
     return {**restored.state["frozen"], **restored.state["params"]}, step
 
 
-def _check_finite(stage, step, metrics):
-    bad = {k: v for k, v in metrics.items() if not np.isfinite(v)}
-    if bad:
+def check_window(stage, window):
+    """Raise if any step of a fetched log window had a non-finite metric, naming the first one."""
+    first = int(window["first_bad"])
+    if first >= 0:
+        bad = {k: float(v) for k, v in window["bad"].items() if not np.isfinite(v)}
         raise FloatingPointError(f"{stage}: non-finite {', '.join(f'{k}={v}' for k, v in bad.items())}"
-                                 f" at step {step}; stopping (no checkpoint of this state is kept)")
+                                 f" at step {first}; stopping (no checkpoint of this state is kept)")
+
+
+def window_means(window):
+    n = max(int(window["count"]), 1)
+    return {k: float(v) / n for k, v in window["sum"].items()}
 
 
 def run_stage(stage, *, graphdef, params, frozen, loss_fn, ocfg, loader, mesh, rng, workdir,
               writer, config, progress=True):
-    """Train `params` for ocfg.steps steps, resuming from the stage's latest checkpoint."""
+    """Train `params` for ocfg.steps steps, resuming from the stage's latest checkpoint.
+
+    Metrics stay on the device, summed over a log window with a record of the first non-finite
+    step; the host reads the window every `config.log_every` steps, at checkpoint steps and at
+    the end, so a checkpoint is written only after a check that covered every step before it."""
     steps = int(ocfg.steps)
     tx, sched = ts.make_optimizer(ocfg, steps=steps)
     state = ts.init_state_on(mesh, tx, params, frozen)
@@ -81,43 +94,35 @@ def run_stage(stage, *, graphdef, params, frozen, loss_fn, ocfg, loader, mesh, r
         writer.truncate(stage, latest)
         _log.info("%s: resumed from step %d", stage, latest)
     start = int(jax.device_get(state["step"]))
-    step_fn = ts.make_train_step(graphdef, loss_fn, tx, sched, mesh)
     cfg_json = json.loads(config.to_json_best_effort())
-
-    window, t_window, pending = [], time.perf_counter(), None
+    train_step = ts.make_train_step(graphdef, loss_fn, tx, sched, mesh)
+    step_fn = window = None
+    t_window = time.perf_counter()
     bar = tqdm(total=steps, initial=start, desc=stage, disable=not progress, dynamic_ncols=True)
-
-    def flush(step, metrics):  # host side, one step late, so the device keeps working
-        m = {k: float(v) for k, v in jax.device_get(metrics).items()}
-        _check_finite(stage, step, m)
-        window.append(m)
-        bar.update(1)
-        bar.set_postfix(loss=f"{m['loss']:.4f}")
-
     try:
         for step in range(start, steps):
-            batch = next(loader)
+            batch = ts.shard_batch(next(loader), mesh)
             data_state = loader.get_state()  # position after this step's batch
-            state, metrics = step_fn(state, ts.shard_batch(batch, mesh), rng)
-            if pending is not None:
-                flush(*pending)
-            pending = (step + 1, metrics)
+            if step_fn is None:  # the first batch fixes the metrics' structure
+                step_fn, new_window = ts.make_logged_step(train_step, mesh, state, batch, rng)
+                window = new_window()
+            state, window = step_fn(state, window, batch, rng)
             done = step + 1
             save = mngr.should_save(done) or done == steps
             if done % config.log_every == 0 or save:
-                flush(*pending)
-                pending = None
+                host = jax.device_get(window)  # waits for this step: every step so far is checked
+                check_window(stage, host)
                 now = time.perf_counter()
-                mean = {k: float(np.mean([w[k] for w in window])) for k in window[-1]}
-                mean["steps_per_s"] = len(window) / max(now - t_window, 1e-9)
+                mean = window_means(host)
+                mean["steps_per_s"] = int(host["count"]) / max(now - t_window, 1e-9)
                 writer.write(stage, done, mean)
-                window, t_window = [], now
+                bar.update(int(host["count"]))
+                bar.set_postfix(loss=f"{mean['loss']:.4f}")
+                window, t_window = new_window(), now
             if save:
                 mngr.save(done, args=ocp.args.Composite(
                     state=ocp.args.StandardSave(state), data=ocp.args.JsonSave(data_state),
                     config=ocp.args.JsonSave(cfg_json)), force=done == steps)
-        if pending is not None:
-            flush(*pending)
     finally:  # a failed run still completes the (good) saves in flight
         bar.close()
         mngr.wait_until_finished()
@@ -158,7 +163,8 @@ def train(config, workdir, *, progress=True) -> dict:
           f"global batch {config.data.batch_size}")
     try:
         s1 = config.stage1
-        loss1 = functools.partial(ts.stage1_loss, temperature=s1.temperature, gamma=s1.gamma,
+        loss1 = functools.partial(ts.stage1_loss, temperature=s1.temperature,
+                                  mm_logit_scale=s1.mm_logit_scale,
                                   w_mask=s1.w_mask, lambda_mm=s1.lambda_mm)
         trained, _ = run_stage(
             "stage1", graphdef=graphdef, params={k: pure[k] for k in STAGES["stage1"]},

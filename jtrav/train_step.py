@@ -60,8 +60,11 @@ def _gather(x):
     return lax.all_gather(x, AXIS, axis=0, tiled=True)
 
 
-def stage1_loss(model, batch, keys_B, *, temperature, gamma, w_mask, lambda_mm):
-    """L_train = (1 - w_mask) L_rank + w_mask L_mask + lambda_MM L_MM on one device's shard."""
+def stage1_loss(model, batch, keys_B, *, temperature, mm_logit_scale, w_mask, lambda_mm):
+    """L_train = (1 - w_mask) L_rank + w_mask L_mask + lambda_MM L_MM on one device's shard.
+
+    `temperature` divides the rank and mask logits (f_i . f_j / t); `mm_logit_scale` multiplies
+    the multimodal ones (gamma f_i . z_s, i.e. 1 / temperature of L_MM)."""
     ex_B, hw = batch["example_mask"], batch["image_hw"]
     fmap = model.decoder(batch["feats"], keys_B=keys_B)
     f_BxPxC = sample_features(fmap, batch["track_uv"], hw)
@@ -90,7 +93,7 @@ def stage1_loss(model, batch, keys_B, *, temperature, gamma, w_mask, lambda_mm):
     seg_global = jnp.arange(n_ex, dtype=jnp.int32)[:, None] * n_seg + seg_all
     mm, v2p, p2v = losses.multimodal_loss(
         f_all.reshape(n_ex * n_pix, c), seg_global.reshape(-1), z_all.reshape(n_ex * n_seg, c),
-        gamma=gamma, f_mask_N=t_all.reshape(-1), z_mask_S=zm_all.reshape(-1))
+        gamma=mm_logit_scale, f_mask_N=t_all.reshape(-1), z_mask_S=zm_all.reshape(-1))
     return {"loss": l_pix + lambda_mm * mm, "pix": l_pix, "rank": l_rank, "mask": l_mask,
             "mm": mm, "v2p": v2p, "p2v": p2v}
 
@@ -177,6 +180,50 @@ def make_train_step(graphdef, loss_fn, tx, sched, mesh, *, return_grads=False):
                 "opt": opt}, metrics
 
     return jax.jit(_shard(step, mesh), donate_argnums=(0,), **_shardings(mesh))
+
+
+def empty_window(metrics):
+    """A log window for the scalar metrics `metrics` (arrays or ShapeDtypeStructs), kept on device.
+
+    sum: per-metric sums over the window's steps; count: its steps; first_bad: the step count
+    after the first step with a non-finite metric (-1: every step finite); bad: that step's
+    metrics (so the host can name the terms)."""
+    for k, v in metrics.items():
+        if getattr(v, "shape", ()) != ():
+            raise ValueError(f"the log window takes scalar metrics; {k!r} has shape {v.shape}")
+    zeros = {k: jnp.zeros((), jnp.float32) for k in metrics}
+    return {"sum": zeros, "count": jnp.zeros((), jnp.int32),
+            "first_bad": jnp.full((), -1, jnp.int32), "bad": dict(zeros)}
+
+
+def accumulate(window, metrics, *, step):
+    """The window with one more step's metrics; `step` is the step count after that step."""
+    m = {k: v.astype(jnp.float32) for k, v in metrics.items()}
+    finite = jnp.all(jnp.stack([jnp.isfinite(v) for v in m.values()]))
+    first = ~finite & (window["first_bad"] < 0)
+    return {"sum": {k: window["sum"][k] + v for k, v in m.items()},
+            "count": window["count"] + 1,
+            "first_bad": jnp.where(first, step.astype(jnp.int32), window["first_bad"]),
+            "bad": {k: jnp.where(first, v, window["bad"][k]) for k, v in m.items()}}
+
+
+def make_logged_step(step_fn, mesh, state, batch, rng):
+    """(state, window, batch, rng) -> (state, window): `step_fn` then `accumulate` of its metrics,
+    in one jit with state and window donated, and () -> a fresh window on the mesh.
+
+    The host reads the window every few steps instead of every step's metrics, so steps queue
+    on the device back to back; the window still records whether every step was finite.
+    state, batch, rng: examples (arrays or ShapeDtypeStructs) fixing the metrics' structure."""
+    shapes = jax.eval_shape(step_fn, state, batch, rng)[1]
+
+    def logged(state, window, batch, rng):
+        state, metrics = step_fn(state, batch, rng)
+        return state, accumulate(window, metrics, step=state["step"])
+
+    rep, data = NamedSharding(mesh, P()), NamedSharding(mesh, P(AXIS))
+    step = jax.jit(logged, donate_argnums=(0, 1), in_shardings=(rep, rep, data, rep),
+                   out_shardings=(rep, rep))
+    return step, jax.jit(lambda: empty_window(shapes), out_shardings=rep)
 
 
 def replicate(tree, mesh):

@@ -21,7 +21,7 @@ from jtrav.fake_data import fake_batch
 from jtrav.models.decoder import sample_features
 from jtrav.models.traversability import init_params
 
-HP = dict(temperature=0.2, gamma=5.0, w_mask=0.05, lambda_mm=1.0)
+HP = dict(temperature=0.2, mm_logit_scale=5.0, w_mask=0.05, lambda_mm=1.0)
 
 
 def reference_terms(graphdef, params, frozen, batch, rng, step):
@@ -49,7 +49,7 @@ def reference_terms(graphdef, params, frozen, batch, rng, step):
     S = z.shape[1]
     seg = (np.arange(B)[:, None] * S + batch["track_seg"]).reshape(-1)
     mm, _, _ = losses.multimodal_loss(
-        f.reshape(-1, f.shape[-1]), jnp.asarray(seg, jnp.int32), z.reshape(-1, z.shape[-1]), gamma=HP["gamma"],
+        f.reshape(-1, f.shape[-1]), jnp.asarray(seg, jnp.int32), z.reshape(-1, z.shape[-1]), gamma=HP["mm_logit_scale"],
         f_mask_N=(batch["track_mask"] & ex[:, None]).reshape(-1),
         z_mask_S=(batch["seg_mask"] & ex[:, None]).reshape(-1))
     pix = (1 - HP["w_mask"]) * rank + HP["w_mask"] * mask

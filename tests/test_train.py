@@ -168,17 +168,21 @@ def test_train_step_compiles_once_and_learns(sharding_results):
         assert key in r["step_metric_keys"]
 
 
-def test_non_finite_metric_stops_the_run_naming_step_and_term(tmp_path, monkeypatch):
-    """The loop itself, with a stand-in step whose loss turns NaN at step 3."""
+def _run_fake_stage(tmp_path, monkeypatch, *, log_every, ckpt_every, losses_by_step, steps=10):
+    """The loop itself, with a stand-in step whose metrics at step s (the count after it) are
+    losses_by_step.get(s, {}) over finite defaults. Returns (error or None, saved steps, logged steps)."""
     config = load_config(str(ROOT / "experiments" / "smoke.py") + ":fake")
-    apply_overrides(config, ["--config.ckpt_every=2", "--config.log_every=1"])
+    apply_overrides(config, [f"--config.ckpt_every={ckpt_every}", f"--config.log_every={log_every}",
+                             f"--config.stage1.steps={steps}"])
+    table = {k: np.full(steps + 2, 1.0, np.float32) for k in ("loss", "rank", "l2_grads")}
+    for s, terms in losses_by_step.items():
+        for k, v in terms.items():
+            table[k][s] = v
 
     def fake_step(graphdef, loss_fn, tx, sched, mesh):
         def step(state, batch, rng):
             s = state["step"] + 1
-            bad = jnp.where(s >= 3, jnp.nan, 1.0)
-            return ({**state, "step": s},
-                    {"loss": bad, "rank": jnp.float32(1.0), "l2_grads": jnp.float32(1.0)})
+            return {**state, "step": s}, {k: jnp.asarray(v)[s] for k, v in table.items()}
         return step
 
     monkeypatch.setattr(jt.ts, "make_train_step", fake_step)
@@ -187,16 +191,57 @@ def test_non_finite_metric_stops_the_run_naming_step_and_term(tmp_path, monkeypa
 
     source = Source(config.data)
     writer = MetricWriter(tmp_path)
-    params = {"w": jnp.ones(3)}
-    with pytest.raises(FloatingPointError, match=r"stage1: non-finite loss=nan at step 3"):
-        jt.run_stage("stage1", graphdef=None, params=params, frozen={}, loss_fn=None, ocfg=config.stage1,
-                     loader=source.loader("train", seed=0), mesh=jt.ts.make_mesh(1), rng=jax.random.key(0),
-                     workdir=tmp_path, writer=writer, config=config, progress=False)
+    error = None
+    try:
+        jt.run_stage("stage1", graphdef=None, params={"w": jnp.ones(3)}, frozen={}, loss_fn=None,
+                     ocfg=config.stage1, loader=source.loader("train", seed=0), mesh=jt.ts.make_mesh(1),
+                     rng=jax.random.key(0), workdir=tmp_path, writer=writer, config=config, progress=False)
+    except FloatingPointError as e:
+        error = str(e)
     writer.close()
     saved = sorted(int(p.name) for p in (tmp_path / "checkpoints" / "stage1").iterdir() if p.name.isdigit())
-    assert saved == [2]  # the state of step 2 was good; nothing after it was kept
-    rows = [json.loads(x) for x in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    jsonl = tmp_path / "metrics.jsonl"
+    rows = [json.loads(x) for x in jsonl.read_text().splitlines()] if jsonl.exists() else []
+    return error, saved, rows
+
+
+NAN, INF = float("nan"), float("inf")
+
+
+def test_non_finite_metric_stops_the_run_naming_step_and_term(tmp_path, monkeypatch):
+    """Read every step: the state of step 2 was good and is kept; nothing after it."""
+    error, saved, rows = _run_fake_stage(tmp_path, monkeypatch, log_every=1, ckpt_every=2,
+                                         losses_by_step={s: {"loss": NAN} for s in range(3, 12)})
+    assert error is not None and "stage1: non-finite loss=nan at step 3" in error
+    assert saved == [2]
     assert [r["step"] for r in rows] == [1, 2]
+
+
+def test_a_transient_nan_between_reads_is_caught_before_any_checkpoint(tmp_path, monkeypatch):
+    """Read every 5 steps, checkpoint every 4: a NaN at step 3 only (finite again at 4, where the
+    checkpoint falls) must stop the run at the read of step 4 with nothing saved or logged."""
+    error, saved, rows = _run_fake_stage(tmp_path, monkeypatch, log_every=5, ckpt_every=4,
+                                         losses_by_step={3: {"loss": NAN}})
+    assert error is not None and "stage1: non-finite loss=nan at step 3" in error
+    assert saved == [] and rows == []
+
+
+def test_the_first_bad_step_and_its_terms_are_named(tmp_path, monkeypatch):
+    """loss NaN at 6, then rank inf at 7 too; the read at 8 names step 6 and loss only, and the
+    checkpoint of step 4 (checked through 4) and the rows of 4 and 5 stay."""
+    error, saved, rows = _run_fake_stage(tmp_path, monkeypatch, log_every=5, ckpt_every=4,
+                                         losses_by_step={6: {"loss": NAN}, 7: {"loss": NAN, "rank": INF}})
+    assert error is not None and "stage1: non-finite loss=nan at step 6;" in error and "rank" not in error
+    assert saved == [4]
+    assert [r["step"] for r in rows] == [4, 5]
+
+
+def test_log_rows_are_window_means_of_every_step(tmp_path, monkeypatch):
+    """With reads every 5 steps the logged loss is the mean over the window, not its last step."""
+    error, _, rows = _run_fake_stage(tmp_path, monkeypatch, log_every=5, ckpt_every=100, steps=10,
+                                     losses_by_step={s: {"loss": float(s)} for s in range(1, 11)})
+    assert error is None
+    assert [(r["step"], r["loss"]) for r in rows] == [(5, 3.0), (10, 8.0)]
 
 
 def test_config_overrides_and_typos():

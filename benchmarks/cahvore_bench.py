@@ -7,7 +7,7 @@ straightforward vectorised transcription of the same equations (written below: N
 algebra, Newton until every point has converged), the ratio between them, and the largest
 difference. JPL's cmod (C) is timed separately by the `--cmod` path, run in the throwaway
 environment that has `cycahvore` (numpy < 2):
-    /work/venv-cyc/bin/python benchmarks/cahvore_bench.py --cmod
+    /tmp/venv-cyc/bin/python benchmarks/cahvore_bench.py --cmod
 """
 
 import argparse

@@ -54,6 +54,7 @@ class Settings:
     range_rel_tol: float = labels.RANGE_REL_TOL
     hazard_height_m: float = hazards.HEIGHT_M
     hazard_cell_m: float = hazards.CELL_M
+    hazard_max_range_m: float = hazards.MAX_RANGE_M
     mask_source: str = "auto"
     mask_min_cover: float = masks.MIN_COVER
     max_track: int = 16384   # rows stored per example (seeded subsample above it)
@@ -354,14 +355,14 @@ def frame_labels(sol, k: int, segs: segments.Segments, settings: Settings, sol_i
     ex["track_ref"] = ref_rows(t_uv[keep], range_img, bright, contrast,
                                truth_class(sol.truth, model, truth_img, t_uv[keep], pose))
     neg_all = hazards.hazard_pixels(model, range_img, exclude_uv=track.uv_Nx2, cell_m=settings.hazard_cell_m,
-                                    height_m=settings.hazard_height_m)
+                                    height_m=settings.hazard_height_m, max_range_m=settings.hazard_max_range_m)
     neg = neg_all[_subsample(len(neg_all), settings.max_neg, rng)]
     ex["neg_uv"] = neg.astype(np.float32)
     ex["neg_ref"] = ref_rows(neg, range_img, bright, contrast, truth_class(sol.truth, model, truth_img, neg, pose))
     if sol.truth is not None and truth_img is not None:
         cls_all = truth_class(sol.truth, model, truth_img, neg_all, pose)
         stats["negatives_truth"] = negatives_report(sol.truth, model, truth_img, pose, neg_all, cls_all, hw,
-                                                    max_range_m=hazards.MAX_RANGE_M)
+                                                    max_range_m=settings.hazard_max_range_m)
     mask_uv, used = masks.expand(image, t_uv, source=settings.mask_source,
                                  mask_path=masks.default_mask_path(fr.left), min_cover=settings.mask_min_cover)
     ex["mask_uv"] = mask_uv[_subsample(len(mask_uv), settings.max_mask, rng)].astype(np.float32)
@@ -521,6 +522,8 @@ def build_features(data, out, *, encoder: str = "texture", weights=None, image_s
     settings = Settings(encoder=encoder, weights=None if weights is None else str(weights),
                         image_size=None if image_size is None else tuple(int(v) for v in image_size),
                         split_seed=split_seed, seed=seed, **label_settings)
+    if settings.wheels not in labels.WHEEL_SETS:
+        raise ValueError(f"wheels must be one of {tuple(labels.WHEEL_SETS)}, got {settings.wheels!r}")
     if settings.mask_source not in masks.SOURCES:
         raise ValueError(f"mask_source must be one of {masks.SOURCES}, got {settings.mask_source!r}")
     out = pathlib.Path(out)

@@ -16,11 +16,15 @@ def build_features(data, out, *, encoder="texture", weights=None, image_size=Non
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python launch.py features",
-        description="Project the wheel tracks of each sol's drive into its left NavCam images, cut 1 m "
-                    "segments with proprioceptive PSDs, find rock negatives from depth, expand masks, encode "
+        description="Compute stereo range from each left/right NavCam pair, project the wheel tracks of "
+                    "each sol's drive into the left image (occlusion by stereo range), label them with the "
+                    "slip of their visual-odometry interval (segments with proprioceptive PSDs), find rock "
+                    "negatives protruding from the stereo ground, expand masks, encode "
                     "the images with a frozen encoder and write one example per image into a TFDS dataset "
                     "(ArrayRecord shards, one per sol; readable without TensorFlow). Resumes an interrupted "
-                    "run in the same --out. Format: docs/examples.md.")
+                    "run in the same --out. A synthetic sol's truth/ is read only for evaluation fields and "
+                    "the printed reports; without truth/ (real data) everything else is the same. "
+                    "Format: docs/examples.md; label rules: docs/labels.md.")
     p.add_argument("--data", required=True, help="dataset root (M2020 format: real release or `launch.py simulate`)")
     p.add_argument("--out", required=True, help="output folder: the TFDS dataset (dataset_info.json, shards)")
     p.add_argument("--encoder", choices=("texture", "dinov2"), default="texture",
@@ -35,6 +39,16 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--track-length", type=float, default=labels.TRACK_LENGTH_M,
                    help=f"metres of drive after each image whose tracks are projected (default {labels.TRACK_LENGTH_M})")
     p.add_argument("--until-next-image", action="store_true", help="also stop each image's track at the next image")
+    p.add_argument("--wheels", choices=tuple(labels.WHEEL_SETS), default="front",
+                   help="wheels whose tracks are labelled: front (default, the paper) or all six "
+                        "(the middle wheels run ~12 cm wider)")
+    p.add_argument("--hazard-max-range", type=float, default=hazards.MAX_RANGE_M,
+                   help=f"rock negatives only within this stereo range, m (default {hazards.MAX_RANGE_M}: "
+                        "stereo height noise grows as range squared)")
+    p.add_argument("--stereo-max-range", type=float, default=40.0,
+                   help="stereo ranges beyond this are invalid, m (default 40)")
+    p.add_argument("--stereo-block-size", type=int, default=None,
+                   help="SGBM block size, odd (default: chosen from the image width, 5 at 320 px)")
     p.add_argument("--hazard-height", type=float, default=hazards.HEIGHT_M,
                    help=f"height above the local ground plane that makes a rock negative, m (default {hazards.HEIGHT_M})")
     p.add_argument("--mask-source", choices=masks.SOURCES, default="auto",
@@ -59,8 +73,16 @@ def main(argv: list[str]) -> int:
     if args.image_size is not None and any(v <= 0 or v % 14 for v in args.image_size):
         raise UsageError(f"--image-size {args.image_size[0]} {args.image_size[1]}: expected two positive "
                          "multiples of 14 (the encoders' patch size)")
+    if not args.hazard_max_range > 0:
+        raise UsageError(f"--hazard-max-range {args.hazard_max_range}: expected a positive number of metres")
+    if not args.stereo_max_range > 1.5:
+        raise UsageError(f"--stereo-max-range {args.stereo_max_range}: expected metres above the 1.5 m minimum range")
+    if args.stereo_block_size is not None and (args.stereo_block_size < 1 or args.stereo_block_size % 2 == 0):
+        raise UsageError(f"--stereo-block-size {args.stereo_block_size}: expected a positive odd integer")
     build_features(args.data, args.out, encoder=args.encoder, weights=args.weights, image_size=args.image_size,
                    workers=args.workers, split_seed=args.split_seed, seed=args.seed, progress=not args.no_progress,
                    track_length_m=args.track_length, until_next_image=args.until_next_image,
-                   hazard_height_m=args.hazard_height, mask_source=args.mask_source)
+                   hazard_height_m=args.hazard_height, mask_source=args.mask_source, wheels=args.wheels,
+                   hazard_max_range_m=args.hazard_max_range, stereo_max_range_m=args.stereo_max_range,
+                   stereo_block_size=args.stereo_block_size)
     return 0

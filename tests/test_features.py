@@ -1,0 +1,122 @@
+"""The features job's labels on the CI world: VO-interval slip, stereo range only, no truth needed."""
+
+import shutil
+
+import numpy as np
+import pytest
+
+from input_pipeline import features, m2020, records, stereo
+
+
+class _BlockMean:
+    """A tiny stand-in encoder (block means), so the test checks labels, not the model."""
+
+    name, dim, grid = "block-mean", 2, (3, 4)
+
+    def __call__(self, images_BxHxW):
+        x = np.asarray(images_BxHxW, np.float32) / 255.0
+        B, H, W = x.shape
+        m = x[:, : H // 3 * 3, : W // 4 * 4].reshape(B, 3, H // 3, 4, W // 4).mean(axis=(2, 4))
+        return np.stack([m, m * m], axis=-1)
+
+
+def _examples(out, meta):
+    exs = []
+    for split in sorted({s["split"] for s in meta["sols"]}):
+        src, _ = records.open_split(out, split, raw=False)
+        exs += [{k: np.asarray(v) for k, v in src[i].items()} for i in range(len(src))]
+    return sorted(exs, key=lambda e: (int(e["sol_index"]), int(e["frame_index"])))
+
+
+@pytest.fixture(scope="module")
+def built(ci_world, tmp_path_factory):
+    """The CI world's features twice: as simulated, and from a copy with every truth/ folder deleted."""
+    root = tmp_path_factory.mktemp("feat")
+    bare = root / "world_no_truth"
+    shutil.copytree(ci_world, bare)
+    for sol in m2020.open_dataset(bare).sols:
+        shutil.rmtree(sol.path / "truth")  # frames.json still names truth/range/*.npy: now missing files
+    runs = {}
+    for name, world in (("truth", ci_world), ("bare", bare)):
+        lines = []
+        meta = features.build_features(world, root / name, encoder=_BlockMean(), progress=False, log=lines.append)
+        runs[name] = {"world": world, "meta": meta, "lines": lines, "examples": _examples(root / name, meta)}
+    return runs
+
+
+def test_every_segment_slip_is_the_simulators_interval_slip(built):
+    run = built["truth"]
+    ds = m2020.open_dataset(run["world"])
+    n_seg = 0
+    for ex in run["examples"]:
+        sol = ds.sols[int(ex["sol_index"])]
+        k = int(ex["frame_index"])
+        tel, iv = sol.telemetry, sol.truth.intervals
+        assert iv is not None, "the CI world should carry truth/intervals.npz"
+        # The drive after image k starts at the capture of frame k = the start of VO interval k; the
+        # example's segments are intervals k, k+1, ... in order.
+        S = len(ex["seg_slip"])
+        np.testing.assert_allclose(tel["segment_start_time"][k], sol.frames[k].time)
+        np.testing.assert_allclose(ex["seg_slip"], np.clip(tel["segment_slip"][k:k + S], 0, 1), rtol=1e-6, atol=1e-7)
+        np.testing.assert_allclose(ex["seg_true_slip"], iv["expected_slip"][k:k + S], rtol=1e-6)
+        # Every track pixel carries its own segment's slip: one measurement per pixel.
+        np.testing.assert_array_equal(ex["track_slip"], ex["seg_slip"][ex["track_seg"]])
+        n_seg += S
+    assert n_seg > 20
+
+
+def test_labels_do_not_read_truth(built):
+    a, b = built["truth"], built["bare"]
+    assert len(a["examples"]) == len(b["examples"]) > 10
+    ci = records.REF_COLUMNS.index("truth_class")
+    for ea, eb in zip(a["examples"], b["examples"]):
+        for key in ("track_uv", "track_slip", "track_seg", "seg_slip", "seg_psd", "neg_uv", "mask_uv", "feats"):
+            np.testing.assert_array_equal(ea[key], eb[key], err_msg=key)
+        # The reference columns match too, except the truth class (-1 without truth).
+        np.testing.assert_array_equal(np.delete(ea["track_ref"], ci, axis=1), np.delete(eb["track_ref"], ci, axis=1))
+        assert (eb["track_ref"][:, ci] == -1).all() and (eb["neg_ref"][:, ci] == -1).all()
+        assert np.isnan(eb["seg_true_slip"]).all() and len(eb["dense_uv"]) == 0
+    assert np.mean(np.concatenate([e["track_ref"][:, ci] for e in a["examples"]]) >= 0) > 0.9
+    assert not any("stereo range vs truth" in ln for ln in b["lines"])
+    assert any("stereo range vs truth" in ln for ln in a["lines"])
+
+
+def test_ref_columns_are_stereo_range_and_image_statistics(built):
+    run = built["truth"]
+    ds = m2020.open_dataset(run["world"])
+    ex = run["examples"][len(run["examples"]) // 2]
+    sol = ds.sols[int(ex["sol_index"])]
+    fr = sol.frames[int(ex["frame_index"])]
+    left = fr.load_left()
+    rng = stereo.stereo_range(left, fr.load_right(), fr.left_model, fr.right_model, bits=8)
+    uv = ex["track_uv"].astype(int)
+    np.testing.assert_array_equal(ex["track_ref"][:, 0], rng[uv[:, 1], uv[:, 0]])
+    assert np.isfinite(ex["track_ref"][:, 0]).all()  # visible track pixels passed the stereo range test
+    img = left.astype(np.float64) / 255.0
+    for x, y, b in zip(uv[:5, 0], uv[:5, 1], ex["track_ref"][:5, 1]):
+        if 2 <= x < left.shape[1] - 2 and 2 <= y < left.shape[0] - 2:
+            assert b == pytest.approx(img[y - 2:y + 3, x - 2:x + 3].mean(), abs=1e-5)
+    assert ((ex["track_ref"][:, 2] >= 0) & (ex["track_ref"][:, 2] <= 0.5)).all()
+
+
+def test_summary_reports_counts_above_the_train_p90(built):
+    run = built["truth"]
+    rep = run["meta"]["label_report"]
+    train = [e for e in run["examples"] if run["meta"]["sols"][int(e["sol_index"])]["split"] == "train"]
+    px = np.concatenate([e["track_slip"] for e in train])
+    assert rep["train_p90_pixel_slip"] == pytest.approx(float(np.quantile(px, 0.9)), rel=1e-6)
+    for split, c in rep["splits"].items():
+        slips = np.concatenate([e["track_slip"] for e in run["examples"]
+                                if run["meta"]["sols"][int(e["sol_index"])]["split"] == split])
+        assert c["track_px"] == len(slips)
+        assert c["track_px_ge_p90_pixel"] == int(np.sum(slips >= rep["train_p90_pixel_slip"]))
+    band = rep["stereo_quality"][0]
+    assert band["band"] == "0-3 m" and band["valid_fraction"] > 0.5 and band["median_abs_error_m"] < 0.2
+    assert rep["negatives"]["neg_px"] > 0 and 0 < rep["negatives"]["fraction_on_rock"] <= 1
+    assert any(ln.strip().startswith("train |") for ln in run["lines"])
+
+
+def test_new_settings_change_the_fingerprint():
+    base = features.Settings().fingerprint()
+    for kw in ({"stereo_max_range_m": 30.0}, {"wheels": "six"}, {"hazard_max_range_m": 8.0}, {"stereo_block_size": 7}):
+        assert features.Settings(**kw).fingerprint() != base

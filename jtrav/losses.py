@@ -1,6 +1,6 @@
 """Training losses: Rank-N-Contrast ranking, mask, multimodal alignment, pinball; traversability.
 
-Equations follow ARCHITECTURE.md ("Contracts"), which transcribes the paper's Eqs. for L_rank
+Equations follow docs/architecture.md ("Contracts"), which transcribes the paper's Eqs. for L_rank
 (Rank-N-Contrast, Zha et al. 2023, with non-driven hazards added to every denominator), L_mask,
 L_MM (CLIP-style, Radford et al. 2021) and the pinball loss of the quantile head.
 

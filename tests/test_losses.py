@@ -1,4 +1,4 @@
-"""jtrav.losses against slow float64 loops written straight from the equations (ARCHITECTURE.md)."""
+"""jtrav.losses against slow float64 loops written straight from the equations (docs/architecture.md)."""
 
 import functools
 import math

@@ -12,7 +12,7 @@ from conftest import FIXTURES, ROOT
 
 THIS = pathlib.Path(__file__).resolve()
 # A path out of the checkout into the team's notes folder, however it is spelled in code or prose.
-OUTSIDE = re.compile(rb"\.\./shared\b|\bshared/(fixtures|ARCHITECTURE|STYLE|MARS_FACTS)|"
+OUTSIDE = re.compile(rb"\.\./shared\b|\bshared/(fixtures|ARCHITECTURE|STYLE|MARS_FACTS)|\bARCHITECTURE\.md|"
                      rb"""(parent|parents\[\d\])\s*/\s*["']shared["']|["']/work/""")
 
 
@@ -52,9 +52,10 @@ def test_nothing_refers_outside_the_checkout():
 
 def test_the_pattern_catches_the_old_spellings():
     for bad in (b'SHARED = ROOT.parent / "shared"', b"see ../shared/ARCHITECTURE.md",
-                b'label = "shared/fixtures/pds4/NLF.xml"', b"HERE.parents[1] / 'shared'", b'open("/work/x")'):
+                b'label = "shared/fixtures/pds4/NLF.xml"', b"(as ARCHITECTURE.md)", b"HERE.parents[1] / 'shared'", b'open("/work/x")'):
         assert OUTSIDE.search(bad), bad
     assert not OUTSIDE.search(b"one compiled program shared by every split")
+    assert not OUTSIDE.search(b"contracts in docs/architecture.md")
 
 
 def test_package_data_is_the_fixture():

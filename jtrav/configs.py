@@ -20,8 +20,13 @@ def load_config(spec: str) -> ml_collections.ConfigDict:
     if not file.is_file():
         raise ConfigFileError(f"--config {spec}: no config file {file}")
     module_spec = importlib.util.spec_from_file_location(f"jtrav_config_{file.stem}", file)
+    if file.suffix != ".py" or module_spec is None:
+        raise ConfigError(f"--config {spec}: expected a Python file (experiments/NAME.py) defining get_config")
     module = importlib.util.module_from_spec(module_spec)
-    module_spec.loader.exec_module(module)
+    try:
+        module_spec.loader.exec_module(module)
+    except SyntaxError as e:  # the user's file: where it is wrong is all they need
+        raise ConfigError(f"--config {spec}: {file}:{e.lineno}: {e.msg}") from e
     if not hasattr(module, "get_config"):
         raise ConfigError(f"--config {spec}: {file} must define get_config(arg=None)")
     try:

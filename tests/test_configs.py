@@ -120,3 +120,9 @@ def test_config_files(tmp_path):
     (tmp_path / "empty.py").write_text("x = 1\n")
     with pytest.raises(ConfigError, match="must define get_config"):
         load_config(str(tmp_path / "empty.py"))
+    (tmp_path / "notes.txt").write_text("get_config = 1\n")
+    with pytest.raises(ConfigError, match="notes.txt: expected a Python file"):
+        load_config(str(tmp_path / "notes.txt"))
+    (tmp_path / "broken.py").write_text("def get_config(arg=None):\n    return (\n")
+    with pytest.raises(ConfigError, match=r"broken.py:2: "):
+        load_config(str(tmp_path / "broken.py"))

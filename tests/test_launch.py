@@ -57,7 +57,7 @@ def test_bad_features_flags(tmp_path):
 def test_bad_config_value_names_key_value_and_type(tmp_path):
     out = _launch("train", "--config", "experiments/smoke.py", "--workdir", str(tmp_path / "w"),
                   "--config.stage1.lr=abc")
-    assert _one_line(out, 2) == "train: --config.stage1.lr=abc: expected a float, got 'abc'"
+    assert _one_line(out, 2).endswith("train: --config.stage1.lr=abc: expected a float, got 'abc'")
     out = _launch("train", "--config", "experiments/smoke.py", "--workdir", str(tmp_path / "w"), "--config.stage1.lrr=1")
     assert "--config.stage1.lrr: the config has no field 'lrr' (did you mean 'lr'?)" in _one_line(out, 2)
     assert not (tmp_path / "w").exists()

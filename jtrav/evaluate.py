@@ -472,11 +472,11 @@ def format_table(m) -> str:
     if s:
         lines.append(f"slip only: driven pixels, slip >= {cut:.4f} ({s[0]['n_unsafe']}) vs below "
                      f"({s[0]['n'] - s[0]['n_unsafe']}); Spearman of q50 (model) / score vs slip")
-        lines.append(f"  {'predictor':<19}{'AUROC':<20}{'AP':<20}{'Spearman px':<20}"
+        lines.append(f"  {'predictor':<19}{'AUROC':<20}{'AP':<20}{'Spearman px':<22}"
                      f"Spearman intervals ({s[0]['n_intervals']})")
         for r in s:
             lines.append(f"  {_pname(r):<19}{_f(r['auroc'], r['ci_auroc']):<20}{_f(r['ap'], r['ci_ap']):<20}"
-                         f"{_f(r['spearman'], r['ci_spearman']):<20}"
+                         f"{_f(r['spearman'], r['ci_spearman']):<22}"
                          f"{_f(r['spearman_intervals'], r['ci_spearman_intervals'])}")
     b = by("rock_band")
     lo, hi = m.get("rock_band_m", (None, None))
@@ -580,7 +580,7 @@ def format_seeds_table(s: dict) -> str:
         rows = [r for r in s["rows"] if r["set"] == set_name]
         if not rows:
             continue
-        lines.append(f"{set_name}:  " + "  ".join(f"{k:<16}" for k in keys))
+        lines.append(f"{set_name + ':':<18}" + "  ".join(f"{k:<16}" for k in keys))
         for r in rows:
             lines.append(f"  {r['predictor']:<16}" + "  ".join(f"{ms(r.get(k, {})):<16}" for k in keys))
     for k, v in s["paired"].items():
@@ -589,21 +589,52 @@ def format_seeds_table(s: dict) -> str:
 
 
 def evaluate_seeds(workdir, seeds: int, data_dir=None, *, progress=True, figures=True, print_table=True) -> dict:
-    """Evaluate seed_workdir(workdir, k) for k < seeds; writes workdir/metrics_seeds.json."""
+    """Evaluate seed_workdir(workdir, k) for k < seeds; writes workdir/metrics_seeds.json
+    (metrics_seeds_<data folder name>.json for another dataset)."""
     per = []
     for k in range(int(seeds)):
         wd = seed_workdir(workdir, k)
         per.append(evaluate(wd, data_dir, progress=progress, figures=figures and k == 0, print_table=False))
-    return write_seeds(workdir, per, print_table=print_table)
+    name = "metrics_seeds.json" if data_dir is None else f"metrics_seeds_{pathlib.Path(str(data_dir)).name}.json"
+    return write_seeds(workdir, per, print_table=print_table, name=name)
 
 
-def write_seeds(workdir, per_seed, *, print_table=True) -> dict:
+def write_seeds(workdir, per_seed, *, print_table=True, name="metrics_seeds.json") -> dict:
     s = json_safe(summarize_seeds(per_seed))
     s["workdirs"] = [m.get("workdir") for m in per_seed]
-    dump_json(pathlib.Path(workdir) / "metrics_seeds.json", s)
+    dump_json(pathlib.Path(workdir) / name, s)
     if print_table:
         print(format_seeds_table(s))
     return s
+
+
+def holdout_row(region: str, m: dict) -> dict:
+    """One row of the region hold-out table from a run's metrics.json."""
+    get = lambda s, p: next((r for r in m.get("rows", []) if r["set"] == s and r["predictor"] == p), {})
+    best = next((p for p in m.get("paired", []) if p["set"] == "protocol" and p["against"] == "best_trivial"
+                 and p["metric"] == "auroc"), None)
+    return {"region": region, "auroc": m.get("auroc"), "ci_auroc": get("protocol", "model").get("ci_auroc"),
+            "ap": m.get("ap"), "max_f1": m.get("max_f1"), "slip_auroc": get("slip", "model").get("auroc"),
+            "ci_slip_auroc": get("slip", "model").get("ci_auroc"), "spearman": m.get("spearman"),
+            "best_trivial": None if best is None else best["predictor"],
+            "best_trivial_auroc": None if best is None else get("protocol", best["predictor"]).get("auroc"),
+            "model_minus_best_auroc": None if best is None else best["diff"],
+            "ci_model_minus_best_auroc": None if best is None else best["ci"],
+            "n_test_sols": len((m.get("bootstrap") or {}).get("test_sols", []))}
+
+
+def format_holdout_table(rows: list) -> str:
+    lines = ["region hold-out (train on the other regions, test on this one): protocol AUROC [95%], AP, "
+             "slip-only AUROC, Spearman, model - best trivial AUROC [95%]",
+             f"  {'test region':<16}{'sols':<6}{'AUROC':<20}{'AP':<8}{'slip AUROC':<12}{'Spearman':<10}"
+             "model - best trivial"]
+    for r in rows:
+        d = r["model_minus_best_auroc"]
+        ci = r["ci_model_minus_best_auroc"] or [None, None]
+        best = "n/a" if d is None else f"{d:+.3f} [{_f(ci[0])},{_f(ci[1])}] vs {r['best_trivial']}"
+        lines.append(f"  {r['region']:<16}{r['n_test_sols']:<6}{_f(r['auroc'], r['ci_auroc']):<20}{_f(r['ap']):<8}"
+                     f"{_f(r['slip_auroc']):<12}{_f(r['spearman']):<10}{best}")
+    return "\n".join(lines)
 
 
 # --------------------------------------------------------------------------------- plumbing

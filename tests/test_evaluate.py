@@ -310,3 +310,12 @@ def test_evaluate_scores_every_stored_pixel_with_the_runs_cut(tiny_run, tmp_path
     saved = json.loads((tmp_path / "metrics.json").read_text())
     for k in ("auroc", "ap", "precision", "recall", "f1", "max_f1", "spearman", "rows", "paired"):
         assert k in saved, k
+
+
+def test_jobs_refuse_bad_seed_flags(capsys):
+    from jtrav.jobs import default, evaluate as ev
+
+    assert default.main(["--seeds", "0"]) == 2
+    assert "--seeds must be >= 1" in capsys.readouterr().err
+    assert ev.main(["--workdir", "w", "--seeds", "2", "--out", "o"]) == 2
+    assert "--seeds" in capsys.readouterr().err

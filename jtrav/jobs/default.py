@@ -3,9 +3,18 @@
 simulate (cached in data/default) -> features with the texture-bank stand-in encoder (cached in
 data/default/features) -> stage 1 + stage 2 training (runs/default, resumable) -> evaluation
 (runs/default/metrics.json, figures) -> the metrics table.
+
+`--seeds N` trains and scores training seeds 0..N-1 (decoder init and data order; the world and
+its features are shared): seed 0 is runs/default itself (the one-seed run), seed k the folder
+runs/default/seed_k; runs/default/metrics_seeds.json holds the mean and std of every metric.
+`--holdout-region R` (or `all`: each region in turn) makes features with every sol of R in the
+test split (data/default/features_holdout_R) and trains runs/default/holdout_R; `all` ends with
+one table row per held-out region (runs/default/metrics_holdout.json).
 """
 
 import argparse
+import inspect
+import json
 import pathlib
 import sys
 import time
@@ -34,17 +43,52 @@ def parser() -> argparse.ArgumentParser:
                    help="size the texture encoder resizes each frame to (default 238 322: ~the default "
                         "world's native 240 x 320, 17 x 23 patches of 14 px)")
     p.add_argument("--workers", type=int, default=2, help="processes for simulate and features (default 2)")
+    p.add_argument("--seeds", type=int, default=1, metavar="N",
+                   help="train and score training seeds 0..N-1 (decoder init, data order; the world fixed): seed 0 "
+                        "in WORKDIR, seed k in WORKDIR/seed_k, mean and std in WORKDIR/metrics_seeds.json "
+                        "(default 1; each seed is another ~4-7 min of training on 2 CPU cores)")
+    p.add_argument("--holdout-region", default=None, metavar="REGION|all",
+                   help="test on every sol of REGION, train on the others (features in DATA/features_holdout_REGION, "
+                        "run in WORKDIR/holdout_REGION); 'all' does each region in turn and prints one row each")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     return p
 
 
+MINUTES_PER_SEED = (4, 7)  # training + evaluation of one seed on 2 CPU cores (README, measured)
+
+
+def _features(data, out, args, progress, holdout=None):
+    from input_pipeline.features import build_features
+
+    kw = {}
+    if holdout is not None:
+        if "holdout_region" not in inspect.signature(build_features).parameters:
+            raise ValueError("--holdout-region: this checkout's `features` cannot hold out a region yet")
+        kw["holdout_region"] = holdout
+    build_features(data, out, encoder="texture", image_size=tuple(args.image_size), workers=args.workers,
+                   progress=progress, **kw)
+
+
+def _train_and_score(config_file, overrides, features, workdir, seeds, stamp, progress):
+    """Seeds 0..seeds-1 of one features dataset; returns the metrics of each."""
+    from jtrav.configs import apply_overrides, load_config
+    from jtrav.evaluate import evaluate, seed_workdir
+    from jtrav.train import train
+
+    per = []
+    for k in range(seeds):
+        wd = seed_workdir(workdir, k)
+        config = apply_overrides(load_config(config_file), [f"--config.data.dir={features}", *overrides,
+                                                             *([f"--config.seed={k}"] if seeds > 1 else [])])
+        stamp(f"3/4 train stage 1 + stage 2 (seed {config.seed}) -> {wd}")
+        train(config, wd, progress=progress)
+        stamp(f"4/4 evaluate seed {config.seed} on the test sols")
+        per.append(evaluate(wd, features, out=wd, progress=progress, figures=k == 0, print_table=False))
+    return per
+
+
 def main(argv: list[str]) -> int:
     args, overrides = parser().parse_known_args(argv)
-    if args.workers < 1:
-        raise UsageError(f"--workers {args.workers}: expected an int >= 1")
-    if any(v <= 0 or v % 14 for v in args.image_size):
-        raise UsageError(f"--image-size {args.image_size[0]} {args.image_size[1]}: expected two positive "
-                         "multiples of 14 (the encoder's patch size)")
     data = pathlib.Path(args.data) if args.data else ROOT / "data" / args.preset
     workdir = pathlib.Path(args.workdir) if args.workdir else ROOT / "runs" / args.preset
     features = data / "features"
@@ -56,11 +100,18 @@ def main(argv: list[str]) -> int:
 
     from jtrav.configs import apply_overrides, load_config
 
-    try:
-        config = apply_overrides(load_config(args.config), [f"--config.data.dir={features}", *overrides])
+    if args.seeds < 1:
+        print(f"default: --seeds must be >= 1, got {args.seeds}", file=sys.stderr)
+        return 2
+    try:  # fail on a bad config before the long steps
+        apply_overrides(load_config(args.config), [f"--config.data.dir={features}", *overrides])
     except (KeyError, ValueError, FileNotFoundError) as e:
         print(f"default: {e}", file=sys.stderr)
         return 2
+    if args.seeds > 1:
+        lo, hi = MINUTES_PER_SEED
+        print(f"default: --seeds {args.seeds} trains {args.seeds} models, ~{lo}-{hi} min each on 2 CPU cores: "
+              f"about {args.seeds * lo}-{args.seeds * hi} min after the world and features", flush=True)
 
     stamp(f"1/4 simulate the {args.preset!r} world -> {data}")
     from jtrav.sim.run import simulate
@@ -68,22 +119,41 @@ def main(argv: list[str]) -> int:
     sim = simulate(data, args.preset, args.seed, workers=args.workers, progress=progress)
     stamp(f"    {sim['simulated']} sols simulated, {sim['reused']} reused")
 
-    stamp(f"2/4 features (texture-bank stand-in encoder) -> {features}")
-    from input_pipeline.features import build_features
+    from jtrav import evaluate as je
 
-    build_features(data, features, encoder="texture", image_size=tuple(args.image_size), workers=args.workers,
-                   progress=progress)
+    try:
+        if args.holdout_region is None:
+            stamp(f"2/4 features (texture-bank stand-in encoder) -> {features}")
+            _features(data, features, args, progress)
+            per = _train_and_score(args.config, overrides, features, workdir, args.seeds, stamp, progress)
+            stamp(f"done: {workdir / 'metrics.json'}, figures {workdir / 'hazard_overlays.png'}, "
+                  f"{workdir / 'roc_pr.png'}")
+            print(je.format_table(per[0]))
+            if args.seeds > 1:
+                je.write_seeds(workdir, per)
+            return 0
+        from input_pipeline import m2020
 
-    stamp(f"3/4 train stage 1 + stage 2 -> {workdir}")
-    from jtrav.train import train
-
-    train(config, workdir, progress=progress)
-
-    stamp("4/4 evaluate on the test sols")
-    from jtrav.evaluate import evaluate, format_table
-
-    m = evaluate(workdir, features, out=workdir, progress=progress, print_table=False)
-    stamp(f"done: {workdir / 'metrics.json'}, figures {workdir / 'hazard_overlays.png'}, "
-          f"{workdir / 'roc_pr.png'}")
-    print(format_table(m))
+        regions = sorted({s.region for s in m2020.open_dataset(data).sols if s.region})
+        todo = regions if args.holdout_region == "all" else [args.holdout_region]
+        bad = [r for r in todo if r not in regions]
+        if bad:
+            raise ValueError(f"--holdout-region {bad[0]!r}: the world's regions are {regions}")
+        rows = []
+        for region in todo:
+            feats, wd = data / f"features_holdout_{region}", workdir / f"holdout_{region}"
+            stamp(f"2/4 features with region {region!r} held out -> {feats}")
+            _features(data, feats, args, progress, holdout=region)
+            per = _train_and_score(args.config, overrides, feats, wd, args.seeds, stamp, progress)
+            if args.seeds > 1:
+                je.write_seeds(wd, per, print_table=False)
+            rows.append(je.holdout_row(region, per[0]))
+        out = workdir / "metrics_holdout.json"
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(je.json_safe(rows), indent=2) + "\n")
+        stamp(f"done: {out}")
+        print(je.format_holdout_table(rows))
+    except (KeyError, ValueError, FileNotFoundError) as e:
+        print(f"default: {e}", file=sys.stderr)
+        return 2
     return 0

@@ -7,15 +7,22 @@ import sys
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python launch.py evaluate",
-        description="Hazard detection on the test sols (unsafe = slip >= the training split's 90th "
-                    "percentile, plus rock pixels; alarm threshold = max-F1 on the calib sols): AUROC, AP, "
-                    "precision, recall, F1, max-F1, Spearman rho(q50, slip), [q10, q90] coverage, and "
-                    "dense metrics against the truth slip on synthetic sols. Writes metrics.json, "
-                    "hazard_overlays.png and roc_pr.png, and prints the table.")
+        description="Scores every stored pixel of the test sols. The paper's protocol (unsafe = slip >= the "
+                    "training split's 90th percentile, plus rock pixels; alarm threshold = max-F1 on the calib "
+                    "sols): AUROC, AP, precision, recall, F1, max-F1; slip only (high- vs low-slip driven "
+                    "pixels: AUROC, AP, Spearman over pixels and intervals); rocks vs driven ground in one "
+                    "range band; quantile calibration. Each beside reference predictors (image row, range, "
+                    "brightness, contrast, terrain-class lookup, interval ceiling) with 95%% intervals over "
+                    "test sols (docs/evaluation.md). Writes metrics.json, hazard_overlays.png and roc_pr.png, "
+                    "and prints the table.")
     p.add_argument("--workdir", required=True, help="a finished training run (launch.py train)")
     p.add_argument("--data", default=None,
-                   help="features dataset (launch.py features) made with the run's encoder "
-                        "(default: the run's own dataset)")
+                   help="features dataset (launch.py features) made with the run's encoder, or a folder of "
+                        "raw sols (M2020 format) whose features are then made with the run's encoder and "
+                        "settings, cached in WORKDIR/eval_features/<name> (default: the run's own dataset)")
+    p.add_argument("--seeds", type=int, default=None, metavar="N",
+                   help="also score the runs of training seeds 1..N-1 (WORKDIR/seed_K; seed 0 is WORKDIR) and "
+                        "write WORKDIR/metrics_seeds.json with the mean and std of every metric")
     p.add_argument("--out", default=None,
                    help="where metrics.json and figures go (default: the workdir for the run's own "
                         "data, else WORKDIR/eval_<data folder name>)")
@@ -26,11 +33,18 @@ def parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str]) -> int:
     args = parser().parse_args(argv)
-    from jtrav.evaluate import evaluate
+    from jtrav.evaluate import evaluate, evaluate_seeds
 
+    if args.seeds is not None and (args.seeds < 1 or args.out):
+        print("evaluate: --seeds needs N >= 1 and no --out (each seed writes into its own run)", file=sys.stderr)
+        return 2
     try:
-        evaluate(args.workdir, args.data, out=args.out, progress=not args.no_progress,
-                 figures=not args.no_figures)
+        if args.seeds:
+            evaluate_seeds(args.workdir, args.seeds, args.data, progress=not args.no_progress,
+                           figures=not args.no_figures)
+        else:
+            evaluate(args.workdir, args.data, out=args.out, progress=not args.no_progress,
+                     figures=not args.no_figures)
     except (FileNotFoundError, ValueError) as e:
         print(f"evaluate: {e}", file=sys.stderr)
         return 2

@@ -4,20 +4,22 @@
    and V (so a 3-D point lands on the same rectified line in both images), the baseline along the
    rectified rows, the focal length of the original models at their centre.
 2. Rectify: each rectified pixel's ray is projected through the original model (`cv2.remap` maps).
-3. Match: OpenCV semi-global block matching (`cv2.StereoSGBM_create`) left-to-right and, on the
-   mirrored pair, right-to-left; a pixel survives only where the two disparities agree within
-   `lr_max_diff_px`, its match falls inside the right image, the patch has texture and the range is
-   within [min_range_m, max_range_m].
+3. Match: OpenCV semi-global block matching (`cv2.StereoSGBM_create`, MODE_SGBM_3WAY) left to
+   right and, on the pair turned upside down and mirrored, right to left; a pixel survives only
+   where the two disparities agree within `lr_max_diff_px`, its match falls inside the right
+   image and the range is within [min_range_m, max_range_m]; its disparity is the mean of the two
+   (which cancels the bias of SGBM's one-way aggregation paths on sloping ground: `disparity`).
 4. Triangulate: depth along the rectified axis Z = f B / d, then back into the left image's own
    grid: every original left pixel samples the rectified disparity at the rectified position of its
    own ray, and its range is the distance along `left_model.unproject` (the same convention as the
    synthetic truth range images, docs/dataset.md). Invalid pixels are NaN.
 
 CAHVORE is non-central: a ray enters at C + s(theta) O rather than at C. The rectified pair is
-central at the original C's, so a pixel's ray is taken from C rather than from its pupil point.
-For the Mars 2020 NavCam the pupil terms are ~1e-8 m (E = (-8e-9, 1e-8, -3e-8)), so the maps are
-computed by projecting points at `map_range_m` (10 m) along each rectified ray, and the range
-correction for the pupil offset is applied exactly along the ray (``(C - origin) . dir``).
+central at the original C's, so rectified rays start at C, and the maps project the point
+MAP_RANGE_M (10 m) along each rectified ray through the original model. For the Mars 2020 NavCam
+(E ~ 1e-8) the pupil moves at most 6.3e-9 m from C, and the pixel of a ray from C differs
+between 2 m and 80 m by at most 5e-7 px (measured at 320 x 240), so one map serves every range.
+The range is measured from the unprojected origin: the offset (C - origin) . dir is added exactly.
 """
 
 from __future__ import annotations
@@ -233,8 +235,9 @@ def disparity(left8_RxC, right8_RxC, *, valid_left_RxC=None, valid_right_RxC=Non
     for the second pass gives it the opposite bias, and the mean cancels it (measured in
     docs/labels.md, "Stereo range").
     "opencv": OpenCV's own check (disp12MaxDiff), whose right disparities come from the same cost
-    volume as the left ones (one pass, cheaper, not an independent match; measured to reject
-    almost nothing); None (or lr_max_diff_px=None): no check.
+    volume as the left ones (one pass, cheaper, not an independent match; kept for comparison: on
+    the default world it gave exactly the table of no check at all); None (or lr_max_diff_px=None):
+    no check.
     """
     if lr_check not in LR_CHECKS:
         raise ValueError(f"lr_check must be one of {LR_CHECKS}, got {lr_check!r}")

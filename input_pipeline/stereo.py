@@ -182,8 +182,10 @@ def sgbm_settings(width: int, focal_px: float, baseline_m: float, *, min_range_m
     """SGBM parameters for a rectified image `width` wide (keyword names of cv2.StereoSGBM_create).
 
     numDisparities covers ranges down to min_range_m (f B / min_range_m, rounded up to 16);
-    blockSize ~ width / 64 (odd, 3..11): 5 at 320 px; P1 = 8 bs^2, P2 = 32 bs^2 (OpenCV's
-    suggested smoothness penalties); speckle windows ~ (width / 32)^2 pixels.
+    blockSize ~ width / 64 (odd, 3..11): 7 for the 426 px wide rectified grid of a 320 x 240 NavCam,
+    3 for 160 x 120; P1 = 8 bs^2, P2 = 32 bs^2 (OpenCV's suggested smoothness penalties); speckle
+    windows of ~(width / 32)^2 pixels, speckle_range in disparity pixels; mode "3way"
+    (MODE_SGBM_3WAY), "sgbm" (5 paths) or "hh" (8 paths, ~2x the time).
     """
     if num_disparities is None:
         num_disparities = int(np.ceil(focal_px * baseline_m / min_range_m / 16.0) * 16)

@@ -319,3 +319,26 @@ def test_jobs_refuse_bad_seed_flags(capsys):
     assert "--seeds must be >= 1" in capsys.readouterr().err
     assert ev.main(["--workdir", "w", "--seeds", "2", "--out", "o"]) == 2
     assert "--seeds" in capsys.readouterr().err
+
+
+def test_raw_sols_get_features_with_the_runs_settings_under_the_workdir(tmp_path, monkeypatch):
+    from input_pipeline import features
+
+    feats = tmp_path / "feats"
+    feats.mkdir()
+    settings = {"encoder": "texture", "weights": None, "image_size": [112, 154], "split_seed": 3, "seed": 0,
+                "track_length_m": 6.0}
+    (feats / "metadata.json").write_text(json.dumps({"settings": settings}))
+    raw = tmp_path / "new_world"
+    raw.mkdir()
+    (raw / "manifest.json").write_text("{}")
+    assert je.is_raw_dataset(raw) and not je.is_raw_dataset(feats)
+    got = {}
+    monkeypatch.setattr(features, "build_features", lambda data, out, **kw: got.update(data=data, out=out, **kw))
+    out = je.features_for_raw(tmp_path / "run", {"data_dir": str(feats)}, raw, progress=False)
+    assert out == tmp_path / "run" / "eval_features" / "new_world" and got["out"] == out
+    assert got["encoder"] == "texture" and got["image_size"] == (112, 154) and got["split_seed"] == 3
+    assert got["track_length_m"] == 6.0
+    (feats / "metadata.json").write_text(json.dumps({"settings": {}}))
+    with pytest.raises(ValueError, match="settings.encoder"):
+        je.features_for_raw(tmp_path / "run", {"data_dir": str(feats)}, raw)

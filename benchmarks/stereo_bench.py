@@ -2,6 +2,7 @@
 
     python launch.py simulate --out /tmp/stereo/ci --preset ci --seed 0
     python benchmarks/stereo_bench.py /tmp/stereo/ci [--max-frames N] [--option KEY=VALUE ...]
+    python benchmarks/stereo_bench.py /tmp/stereo/hi --simulate ci --sols 1 --camera-bin 4 --bits 12
 
 Runs `input_pipeline.stereo.stereo_range` on every frame of every sol of a synthetic dataset
 (options as keyword arguments, e.g. `--option block_size=7 --option mode=hh`), pools all pixels,
@@ -9,6 +10,11 @@ and prints the `stereo.quality` table against `truth/range` and the time per pai
 the pairs after the first, which also builds the cached rectification maps; reading the PNGs is
 not timed), as wall-clock and as CPU time of the process (all threads: the better figure on a
 busy machine). `--threads N` sets OpenCV's thread count.
+
+`--simulate PRESET` first writes the dataset (if the folder does not exist yet) with that preset's
+world and, optionally, another camera (`--camera-bin`, `--bits`; a bin of 4 also takes the full
+preset's render step floor of 2 pixels): e.g. the full preset's 1280 x 960 12-bit camera on the
+CI terrain, which renders in about a minute.
 """
 
 import argparse
@@ -35,13 +41,43 @@ def _option(text):
         return key, value      # a bare word, e.g. mode=hh
 
 
+def simulate(out, preset, *, sols, camera_bin, bits):
+    """The preset's world with another camera; the simulator's config is changed for this call only."""
+    from jtrav.sim import run
+
+    orig = run.resolve_config
+
+    def config(p, n=None):
+        cfg = orig(p, n)
+        if camera_bin is not None:
+            cfg.camera.bin = int(camera_bin)
+            if camera_bin <= 4:
+                cfg.render.step_floor_px = 2.0     # as the full preset at bin 4
+        if bits is not None:
+            cfg.camera.bits = int(bits)
+        return cfg
+
+    run.resolve_config = config
+    try:
+        run.simulate(out, preset, seed=0, sols=sols, workers=1, progress=False)
+    finally:
+        run.resolve_config = orig
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("data", type=pathlib.Path, help="a synthetic dataset folder (launch.py simulate --out)")
     ap.add_argument("--max-frames", type=int, default=None, help="stop after this many pairs")
     ap.add_argument("--option", type=_option, action="append", default=[], help="KEY=VALUE for stereo_range")
     ap.add_argument("--threads", type=int, default=None, help="cv2.setNumThreads (default: OpenCV's choice)")
+    ap.add_argument("--simulate", choices=("ci", "default", "full"), default=None,
+                    help="first simulate this preset (seed 0) into DATA if DATA does not exist")
+    ap.add_argument("--sols", type=int, default=None, help="with --simulate: number of sols")
+    ap.add_argument("--camera-bin", type=int, default=None, help="with --simulate: NavCam binning (4: 1280 x 960)")
+    ap.add_argument("--bits", type=int, choices=(8, 12), default=None, help="with --simulate: image bits")
     args = ap.parse_args(argv)
+    if args.simulate is not None and not args.data.exists():
+        simulate(args.data, args.simulate, sols=args.sols, camera_bin=args.camera_bin, bits=args.bits)
     if args.threads is not None:
         cv2.setNumThreads(args.threads)
     opts = dict(args.option)

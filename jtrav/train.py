@@ -131,15 +131,30 @@ def run_stage(stage, *, graphdef, params, frozen, loss_fn, ocfg, loader, mesh, r
     return final["params"], final["frozen"]
 
 
+def _every_track_pixel(source, split):
+    """One unshuffled pass over the whole split with every stored track row (nothing subsampled,
+    and every host reads all of it, so all hosts agree on the threshold)."""
+    if source.kind != "tfds":
+        return source.loader(split, seed=0, num_epochs=1, shuffle=False)
+    from input_pipeline.pipeline import make_loader
+
+    return make_loader(source.dir, split, batch_size=source.host_batch, seed=0, num_epochs=1,
+                       shuffle=False, shard_index=0, shard_count=1,
+                       max_sizes={"track": None, "seg": None, "neg": 1, "mask": 1, "dense": 1},
+                       num_threads=source.cfg.num_threads, prefetch=source.cfg.prefetch)
+
+
 def slip_quantile(source, split, q=0.9, *, max_batches=None):
-    """The q-quantile of valid track-pixel slip over a split (one pass, unshuffled)."""
-    loader = source.loader(split, seed=0, num_epochs=1, shuffle=False)
+    """The q-quantile of the slip of every valid track pixel of `split`, and their count.
+
+    `train` calls it on the training split only: the unsafe-slip threshold that evaluation
+    applies to the test and calib sols is fixed by the sols the decoder was trained on."""
     slips = []
-    for i, batch in enumerate(loader):
+    for i, batch in enumerate(_every_track_pixel(source, split)):
         if max_batches is not None and i >= max_batches:
             break
         valid = batch["track_mask"] & batch["example_mask"][:, None]
-        slips.append(batch["track_slip"][valid])
+        slips.append(np.asarray(batch["track_slip"])[valid])
     slips = np.concatenate(slips) if slips else np.zeros(0)
     if slips.size == 0:
         raise ValueError(f"{source.dir}: split {split!r} has no track pixels")

@@ -1,11 +1,13 @@
-"""Training end to end: the sharded step (1, 2, 4 devices vs an unsharded reference), the loop's NaN
-stop, configs, the real `launch.py` path on the ci world (simulate -> features -> train smoke ->
-evaluate), and a run killed with SIGKILL mid-way that, restarted with the same command, ends
-exactly where an uninterrupted run ends.
+"""Training end to end: the sharded step (1, 2, 4 devices vs an unsharded reference), learning on
+learnable fake data (and not on permuted slips), the loop's NaN stop, the stage-2 freeze, the
+unsafe-slip threshold's split, configs, the real `launch.py` path on the ci world (simulate ->
+features -> train smoke -> evaluate), and a run killed with SIGKILL mid-way that, restarted with
+the same command, ends exactly where an uninterrupted run ends.
 
-The sharding check runs in a background subprocess (4 host devices) started with the module, so
-its compiles overlap the ci world's; both use XLA:CPU optimisation level 0, which roughly halves
-compile time and changes nothing the tests compare (every compared run uses the same flags).
+The sharding check (4 host devices) and the learning check run in background subprocesses started
+with the module, so their compiles overlap the ci world's; all use XLA:CPU optimisation level 0,
+which roughly halves compile time and changes nothing the tests compare (every compared run uses
+the same flags).
 """
 
 import json
@@ -39,11 +41,31 @@ def sharding_proc():
         proc.communicate()
 
 
+@pytest.fixture(scope="module", autouse=True)
+def learning_proc():
+    env = dict(os.environ, PYTHONPATH=str(ROOT), XLA_FLAGS=FAST_XLA)
+    proc = subprocess.Popen([sys.executable, str(ROOT / "tests" / "learning_check.py")], cwd=ROOT, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    yield proc
+    if proc.poll() is None:
+        proc.kill()
+        proc.communicate()
+
+
+def _results(proc):
+    stdout, stderr = proc.communicate(timeout=600)
+    assert proc.returncode == 0, stderr[-3000:]
+    return json.loads(stdout.strip().splitlines()[-1])
+
+
 @pytest.fixture(scope="module")
 def sharding_results(sharding_proc):
-    stdout, stderr = sharding_proc.communicate(timeout=600)
-    assert sharding_proc.returncode == 0, stderr[-3000:]
-    return json.loads(stdout.strip().splitlines()[-1])
+    return _results(sharding_proc)
+
+
+@pytest.fixture(scope="module")
+def learning_results(learning_proc):
+    return _results(learning_proc)
 
 
 def _env(cache):
@@ -83,7 +105,12 @@ def test_smoke_train_then_evaluate_through_launch(ci):
                 "dense_spearman", "dense_auroc", "encoder", "data_dir"):
         assert key in m, key
     assert m["encoder"].startswith("texture") and m["n_track"] > 0 and m["n_neg"] >= 0
-    assert m["auroc"] is None or 0.0 <= m["auroc"] <= 1.0
+    # the ci world's test split holds both classes, so every protocol metric is a number
+    assert 0 < m["n_track_unsafe"] < m["n_track"] + m["n_neg"], m
+    for key in ("auroc", "ap", "max_f1"):
+        assert isinstance(m[key], float) and 0.0 < m[key] <= 1.0, (key, m[key])
+    run_json = json.loads((run / "run.json").read_text())
+    assert m["slip_unsafe_threshold"] == run_json["slip_unsafe_threshold"]
     assert "AUROC" in out.stdout and "max-F1" in out.stdout
     for name in ("hazard_overlays.png", "roc_pr.png", "run.json", "config.json"):
         assert (run / name).is_file(), name
@@ -118,6 +145,78 @@ def _restore(run):
     meta = json.loads((run / "run.json").read_text())
     _, template = init_params(config.model, feat_dim=meta["dim"], psd_dim=meta["num_freq"])
     return {stage: restore_params(run, stage, template=template, config=config) for stage in ("stage1", "stage2")}
+
+
+def test_stage2_leaves_decoder_and_proprio_bit_identical_and_trains_the_head(ci):
+    (p1, step1), (p2, step2) = _restore(ci["run"])["stage1"], _restore(ci["run"])["stage2"]
+    assert step1 == 60 and step2 == 10
+    for part in ("decoder", "proprio"):
+        leaves1, leaves2 = jax.tree.leaves(p1[part]), jax.tree.leaves(p2[part])
+        assert len(leaves1) == len(leaves2) > 0
+        assert all(np.array_equal(np.asarray(a), np.asarray(b)) for a, b in zip(leaves1, leaves2)), part
+    # stage 1 carried the head frozen at its initial values; stage 2 moved every leaf of it
+    moved = jax.tree.map(lambda a, b: not np.array_equal(np.asarray(a), np.asarray(b)), p1["head"], p2["head"])
+    assert all(jax.tree.leaves(moved)), moved
+
+
+def _stored_track_slip(features, split):
+    from input_pipeline.pipeline import make_loader
+
+    loader = make_loader(features, split, batch_size=1, seed=0, num_epochs=1, shuffle=False, shard_index=0,
+                         shard_count=1, max_sizes="stored", num_threads=1, prefetch=1)
+    return np.concatenate([b["track_slip"][b["track_mask"] & b["example_mask"][:, None]] for b in loader])
+
+
+def test_unsafe_threshold_is_the_train_splits_p90_of_every_track_pixel(ci):
+    run = json.loads((ci["run"] / "run.json").read_text())
+    p90 = {split: float(np.quantile(_stored_track_slip(ci["root"] / "features", split), 0.9))
+           for split in ("train", "calib", "test")}
+    assert len(set(p90.values())) == 3, p90  # the splits differ, so the check below can tell them apart
+    assert run["slip_unsafe_threshold"] == pytest.approx(p90["train"], rel=1e-6, abs=0), p90
+    assert run["train_track_pixels"] == _stored_track_slip(ci["root"] / "features", "train").size
+
+
+def test_slip_quantile_uses_valid_pixels_of_the_named_split_only():
+    """Padded pixels and padded examples hold huge slips that must not count; other splits differ."""
+    rng = np.random.default_rng(0)
+
+    def batch(slip_lo, slip_hi):
+        slip = rng.uniform(slip_lo, slip_hi, (3, 5)).astype(np.float32)
+        track_mask = np.ones((3, 5), bool)
+        track_mask[0, 3:] = False
+        slip[0, 3:] = 50.0  # padded rows of a real example
+        slip[2] = 90.0  # a padded example (its track rows look valid)
+        return {"track_slip": slip, "track_mask": track_mask, "example_mask": np.array([True, True, False])}
+
+    splits = {"train": [batch(0.0, 0.2) for _ in range(3)], "calib": [batch(0.5, 0.6)], "test": [batch(0.8, 0.9)]}
+
+    class Stub:
+        kind, dir = "stub", "stub-data"
+
+        def loader(self, split, *, seed, num_epochs=None, shuffle=True):
+            assert num_epochs == 1 and not shuffle  # one unshuffled pass
+            return iter(splits[split])
+
+    want = np.concatenate([np.concatenate([b["track_slip"][0, :3], b["track_slip"][1]]) for b in splits["train"]])
+    got, n = jt.slip_quantile(Stub(), "train", 0.9)
+    assert n == want.size == 24 and got == pytest.approx(np.quantile(want, 0.9), rel=1e-7)
+    assert got < 0.2
+    assert jt.slip_quantile(Stub(), "calib", 0.9)[0] > 0.5
+    splits["empty"] = [dict(batch(0, 1), example_mask=np.zeros(3, bool))]
+    with pytest.raises(ValueError, match="stub-data: split 'empty' has no track pixels"):
+        jt.slip_quantile(Stub(), "empty")
+
+
+def test_model_learns_slip_where_the_fake_data_makes_it_learnable(learning_results):
+    """tests/learning_check.py: held-out AUROC of the hazard score (and of q50) against unsafe slip."""
+    r = learning_results["learnable"]
+    assert r["n_unsafe"] >= 20 and r["n_pixels"] - r["n_unsafe"] >= 20, r
+    assert r["auroc"] >= 0.8 and r["auroc_q50"] >= 0.8, r
+
+
+def test_model_trained_on_permuted_slips_learns_nothing_about_slip(learning_results):
+    r = learning_results["permuted"]
+    assert r["auroc"] <= 0.6 and r["auroc_q50"] <= 0.6, r
 
 
 def test_sigkill_mid_run_then_same_command_matches_uninterrupted(ci):

@@ -172,6 +172,16 @@ def _check_truth(c, s, n_frames):
         sun = tr.sun
         if len(sun.get("frame", ())) != n_frames:
             c.add(s.name, tr.path / "sun.csv", f"{len(sun.get('frame', ()))} rows, the sol has {n_frames} frames")
+        iv = tr.intervals
+        if iv is not None:
+            tel = s.telemetry
+            if not (np.array_equal(iv["start_time"], tel.get("segment_start_time"))
+                    and np.array_equal(iv["end_time"], tel.get("segment_end_time"))):
+                c.add(s.name, tr.path / "intervals.npz", "fields 'start_time', 'end_time': not the telemetry's "
+                      "segment_start_time, segment_end_time")
+            n_cls = len(tr.class_names)
+            if n_cls and not ((iv["class"] >= 0) & (iv["class"] < n_cls)).all():
+                c.add(s.name, tr.path / "intervals.npz", f"field 'class': indices outside the {n_cls} classes of config.json")
     except m2020.DataError as e:
         c.error(s.name, e)
 

@@ -293,3 +293,50 @@ def test_truth_intervals_absent_is_none(ci_world, tmp_path):
     shutil.copytree(ci_world / world.sol_name(0), w / world.sol_name(0))
     (w / world.sol_name(0) / "truth" / "intervals.npz").unlink()
     assert m2020.Truth(w / world.sol_name(0) / "truth").intervals is None
+
+
+# ------------------------------------------------------------------ classes and route policies
+def test_each_class_is_one_record_and_unknown_names_fail():
+    from jtrav.sim import drive, planner, presets
+    for i, name in enumerate(classes.CLASSES):
+        rec = classes.get(name)
+        assert tuple(slip._TABLE[i]) == rec.slip and drive._HARD[i] == rec.hardness
+    with pytest.raises(KeyError, match="lava"):
+        classes.get("lava")
+    with pytest.raises(KeyError, match="teleport"):
+        planner.draw_route(np.random.default_rng(0), {"teleport": 1.0})
+    # a region whose biases name a class without a record fails instead of falling back to a default
+    from jtrav.sim import terrain
+    cfg = get_config("ci")
+    bad = dict(presets.REGIONS["crater_floor"], bias=dict(presets.REGIONS["crater_floor"]["bias"], lava=1.0))
+    presets.REGIONS["lava_plain"] = bad
+    try:
+        with pytest.raises((KeyError, ValueError), match="lava"):
+            terrain.make_terrain(np.random.default_rng(0), cfg, "lava_plain", (-4.0, 12.0, -7.0, 7.0))
+    finally:
+        del presets.REGIONS["lava_plain"]
+    with pytest.raises(KeyError, match="lava"):
+        terrain.make_terrain(np.random.default_rng(0), cfg, "crater_floor", (-4.0, 12.0, -7.0, 7.0), bias_shift=dict(lava=1.0))
+
+
+def test_route_policies_set_costs_and_the_slope():
+    from jtrav.sim import planner, terrain
+    rng = np.random.default_rng(0)
+    draws = [planner.draw_route(rng, {"avoid_sand": 0.5, "cross_ripples": 0.5}) for _ in range(200)]
+    assert 70 < draws.count("cross_ripples") < 130
+    ripples, sand = classes.CLASS_INDEX["ripples"], classes.CLASS_INDEX["sand"]
+    cross, avoid = planner.class_costs(rng, "cross_ripples"), planner.class_costs(rng, "avoid_sand")
+    assert cross[ripples] < 0.5 < classes.get("ripples").planner_cost == avoid[ripples] and avoid[sand] > cross[sand]
+    # the climb policy's ground rises along the heading
+    cfg = get_config("ci")
+    t = terrain.make_terrain(np.random.default_rng(1), cfg, "delta_front", (-4.0, 12.0, -7.0, 7.0), uphill_azimuth=0.0)
+    assert t.params["tilt_azimuth_deg"] == 0.0
+    assert t.height[-40:].mean() > t.height[:40].mean() + 0.3
+
+
+def test_ci_world_records_its_route_policy(ci_world):
+    from jtrav.sim import planner
+    ds = m2020.open_dataset(ci_world)
+    for sol in ds.sols:
+        assert sol.truth.config["planner"]["route"] in planner.ROUTES
+        assert json.loads((ci_world / sol.name / "done.json").read_text())["route"] == sol.truth.config["planner"]["route"]

@@ -53,4 +53,5 @@ def main(argv: list[str]) -> int:
     print(f"wrote {len(res['manifest']['sols'])} sols to {args.out} ({res['simulated']} simulated, {res['reused']} "
           f"already done) in {res['seconds']:.1f} s")
     print(realism.format_summary(res["realism"]))
+    print(realism.format_split_counts(res["split_counts"]))
     return 0

@@ -3,8 +3,8 @@
 Like ENav/GESTALT (MARS_FACTS: ENav scores candidate paths of a few metres), each step scores a fan
 of constant-curvature arcs from the current pose and drives a short piece of the best one. Wheels
 never touch a rock that is a geometric hazard; rocks taller than the belly limit never pass under
-the body; a human planner's taste is in the class costs: ripples and dunes mostly avoided, sand
-sometimes accepted (a preference drawn per sol).
+the body; a human planner's taste is in the class costs, set per sol by its route policy (`ROUTES`):
+sand avoided, or accepted, or a ripple field crossed, or a sandy slope climbed.
 """
 
 import numpy as np
@@ -13,6 +13,38 @@ from scipy import ndimage
 from jtrav.sim import classes, rover
 
 WHEEL_HAZARD_M = 0.15     # rocks protruding this much are never driven over (approximation)
+
+# Route policies: what the operators ask of a sol's drive (docs/sim.md, with the drives they are
+# modelled on). `cost`: class -> (lo, hi) planner cost per metre drawn per sol, overriding the
+# class record's; `bias`: class -> log-odds added to the region's (where the drive goes); `climb`:
+# the goal lies up the regional slope.
+ROUTES = {
+    "avoid_sand": dict(cost=dict(sand=(1.2, 2.0)), bias={}, climb=False),
+    "direct": dict(cost=dict(sand=(0.0, 1.2)), bias={}, climb=False),
+    "cross_ripples": dict(cost=dict(sand=(0.0, 0.3), ripples=(0.1, 0.3), dune=(0.5, 1.0)), bias=dict(ripples=1.2, dune=0.5),
+                          climb=False),
+    "climb_sandy_slope": dict(cost=dict(sand=(0.0, 0.3)), bias=dict(sand=0.8), climb=True),
+}
+
+
+def draw_route(rng, probabilities: dict) -> str:
+    """One route policy name from {name: probability} (a region's entry of cfg.routes)."""
+    names = sorted(probabilities)
+    for n in names:
+        if n not in ROUTES:
+            raise KeyError(f"unknown route policy {n!r}; policies are {sorted(ROUTES)}")
+    p = np.array([float(probabilities[n]) for n in names])
+    if p.min() < 0 or p.sum() <= 0:
+        raise ValueError(f"route probabilities must be >= 0 with a positive sum, got {dict(probabilities)}")
+    return names[int(rng.choice(len(names), p=p / p.sum()))]
+
+
+def class_costs(rng, route: str) -> np.ndarray:
+    """Planner cost per class (CLASSES order): the class records', with the route's draws."""
+    cost_c = classes.table("planner_cost")
+    for name, (lo, hi) in sorted(ROUTES[route]["cost"].items()):
+        cost_c[classes.CLASS_INDEX[classes.get(name).name]] = rng.uniform(lo, hi)
+    return cost_c
 
 
 def hazard_maps(terrain, *, wheel_margin_m, belly_limit_m):
@@ -77,14 +109,12 @@ def _footprint(px, py, pyaw, local_Px2):
     return px[..., None] + c * local_Px2[:, 0] - s * local_Px2[:, 1], py[..., None] + s * local_Px2[:, 0] + c * local_Px2[:, 1]
 
 
-def plan(terrain, start_xyyaw, goal_xy, cfg, rng, *, bounds):
+def plan(terrain, start_xyyaw, goal_xy, cfg, rng, *, bounds, route="direct"):
     """Dense path samples (x, y, yaw) every cfg.drive.path_step_m, and why the drive ended."""
     pc = cfg.planner
     wheel_bad, belly_bad = hazard_maps(terrain, wheel_margin_m=pc.wheel_margin_m, belly_limit_m=cfg.rocks.belly_limit_m)
     tilt = vehicle_tilt_deg(terrain)
-    cost_c = classes.table("planner_cost")
-    sand_pref = rng.uniform(*pc.sand_cost)
-    cost_c[classes.CLASS_INDEX["sand"]] = sand_pref
+    cost_c = class_costs(rng, route)
     wheels = rover.WHEELS_6x3[:, :2]
     body = _body_points()
     x0, x1, y0, y1 = bounds
@@ -144,5 +174,6 @@ def plan(terrain, start_xyyaw, goal_xy, cfg, rng, *, bounds):
         xs.extend(px[0]), ys.extend(py[0]), yaws.extend(pyaw[0])
         x, y, yaw, k_prev = float(px[0, -1]), float(py[0, -1]), float(pyaw[0, -1]), k
         length += pc.advance_m
-    return dict(x=np.array(xs), y=np.array(ys), yaw=np.array(yaws), reason=reason, sand_preference=float(sand_pref),
+    return dict(x=np.array(xs), y=np.array(ys), yaw=np.array(yaws), reason=reason, route=route,
+                class_cost={c: float(v) for c, v in zip(classes.CLASSES, cost_c)},
                 goal=tuple(map(float, goal_xy)))

@@ -17,16 +17,29 @@ from jtrav.sim.classes import CLASS_INDEX, CLASSES  # noqa: F401  (index -> name
 REGIONS = {
     "crater_floor": dict(
         bias=dict(bedrock=0.6, layered_bedrock=-1.5, regolith=1.0, gravel=0.6, sand=0.2, ripples=-0.6, dune=-3.0),
-        tilt_deg=(0.5, 3.0), relief_m=0.15, rock_cover=0.05, ripple_height_m=(0.03, 0.08), dune_height_m=(0.4, 0.8)),
+        tilt_deg=(0.5, 3.0), relief_m=0.15, rock_cover=0.05, ripple_wavelength_m=(1.0, 3.0), ripple_height_m=(0.03, 0.10),
+        dune_height_m=(0.4, 0.8)),
     "ripple_field": dict(
         bias=dict(bedrock=-0.8, layered_bedrock=-3.0, regolith=0.4, gravel=-0.2, sand=0.6, ripples=1.4, dune=0.0),
-        tilt_deg=(0.5, 3.0), relief_m=0.15, rock_cover=0.02, ripple_height_m=(0.05, 0.15), dune_height_m=(0.6, 1.4)),
+        tilt_deg=(0.5, 3.0), relief_m=0.15, rock_cover=0.02, ripple_wavelength_m=(1.0, 5.0), ripple_height_m=(0.08, 0.20),
+        dune_height_m=(0.6, 1.4)),
     "delta_front": dict(
         bias=dict(bedrock=0.5, layered_bedrock=1.1, regolith=0.2, gravel=0.8, sand=-0.4, ripples=-1.2, dune=-3.0),
-        tilt_deg=(3.0, 8.0), relief_m=0.4, rock_cover=0.08, ripple_height_m=(0.03, 0.08), dune_height_m=(0.4, 0.8)),
+        tilt_deg=(3.0, 8.0), relief_m=0.4, rock_cover=0.15, ripple_wavelength_m=(1.0, 3.0), ripple_height_m=(0.03, 0.10),
+        dune_height_m=(0.4, 0.8)),
     "rim_slopes": dict(
         bias=dict(bedrock=0.4, layered_bedrock=0.0, regolith=0.6, gravel=0.2, sand=0.8, ripples=-0.6, dune=-0.8),
-        tilt_deg=(9.0, 18.0), relief_m=0.3, rock_cover=0.06, ripple_height_m=(0.03, 0.10), dune_height_m=(0.5, 1.0)),
+        tilt_deg=(9.0, 18.0), relief_m=0.3, rock_cover=0.08, ripple_wavelength_m=(1.0, 3.0), ripple_height_m=(0.03, 0.10),
+        dune_height_m=(0.5, 1.0)),
+}
+
+# Route policies per region (planner.ROUTES), drawn once per sol: probabilities, an approximation of
+# how often operators take each kind of drive there. Slopes are climbed where there are slopes.
+ROUTE_PROBABILITIES = {
+    "crater_floor": dict(avoid_sand=0.35, direct=0.35, cross_ripples=0.3),
+    "ripple_field": dict(avoid_sand=0.3, direct=0.2, cross_ripples=0.5),
+    "delta_front": dict(avoid_sand=0.3, direct=0.3, cross_ripples=0.1, climb_sandy_slope=0.3),
+    "rim_slopes": dict(avoid_sand=0.25, direct=0.2, climb_sandy_slope=0.55),
 }
 
 
@@ -35,7 +48,8 @@ def _base() -> ml_collections.ConfigDict:
     c.preset = ""
     c.n_sols = 3
     c.regions = ["crater_floor", "ripple_field", "delta_front"]
-    c.splits = dict(train=0.6, calibration=0.2, test=0.2)   # by sol, stratified over regions
+    c.splits = dict(train=0.6, calibration=0.2, test=0.2)   # by sol, stratified over regions (input_pipeline/splits.py)
+    c.routes = {r: dict(p) for r, p in ROUTE_PROBABILITIES.items()}
     c.sol_length_m = (5.0, 8.0)          # planned drive length per sol (straight-line goal distance)
 
     c.grid = ml_collections.ConfigDict(dict(
@@ -77,7 +91,6 @@ def _base() -> ml_collections.ConfigDict:
     c.planner = ml_collections.ConfigDict(dict(
         lookahead_m=4.5, advance_m=0.5, n_arcs=15, max_curvature=0.35,
         wheel_margin_m=0.10,     # clearance kept between a wheel edge and a rock
-        sand_cost=(0.0, 1.2),   # sand preference drawn per sol (other class costs: classes.py)
         slope_cost_deg=12.0, max_tilt_deg=25.0,
     ))
     return c
@@ -92,9 +105,10 @@ def get_config(preset: str = "default") -> ml_collections.ConfigDict:
     if preset == "ci":
         pass
     elif preset == "default":
-        c.n_sols = 14
+        c.n_sols = 40                          # 10 per region: every split draws from every region
         c.regions = ["crater_floor", "ripple_field", "delta_front", "rim_slopes"]
-        c.sol_length_m = (20.0, 28.0)
+        c.sol_length_m = (18.0, 26.0)
+        c.splits = dict(train=0.55, calibration=0.15, test=0.3)   # test sized in high-slip intervals (docs/sim.md)
         c.grid.cell_m = 0.04
         c.grid.ahead_m = 14.0
         c.grid.side_m = 12.0

@@ -54,7 +54,7 @@ def sol_stats(terrain, ph, segs, tel, path, cfg, region):
     rb = deg(tel["rocker_bogie"])
     end = "slip_limit" if segs and segs[-1]["slip"] > cfg.drive.slip_limit else path["reason"]
     return dict(
-        region=region, end=end, frames=len(segs) + 1, telemetry_samples=int(len(tel["time"])),
+        region=region, route=path.get("route"), end=end, frames=len(segs) + 1, telemetry_samples=int(len(tel["time"])),
         duration_s=float(tel["time"][-1]), distance_wo_m=float(sum(s["dist_wo"] for s in segs)),
         segment_slip=[float(s["slip"]) for s in segs], segment_class=seg_cls,
         wheel_hazard_contacts=wheel_hits, belly_hazard_contacts=belly_hits, small_rocks_driven_over=small,
@@ -82,6 +82,9 @@ def summarize(all_stats):
         slip_by_region={r: _describe(np.concatenate([np.asarray(s["segment_slip"]) for s in all_stats if s["region"] == r]))
                         for r in regions},
         slip_by_class={c: _describe(slips[np.array(cls) == c]) for c in sorted(set(cls))},
+        slip_by_route={r: _describe(np.concatenate([np.asarray(s["segment_slip"]) for s in all_stats if s.get("route") == r]))
+                       for r in sorted({s.get("route") for s in all_stats if s.get("route")})},
+        sols_by_route={r: sum(s.get("route") == r for s in all_stats) for r in sorted({s.get("route") for s in all_stats if s.get("route")})},
         wheel_hazard_contacts=int(sum(s["wheel_hazard_contacts"] for s in all_stats)),
         belly_hazard_contacts=int(sum(s["belly_hazard_contacts"] for s in all_stats)),
         min_wheel_clearance_m=min((s["min_wheel_clearance_m"] for s in all_stats if s["min_wheel_clearance_m"] is not None), default=None),
@@ -117,7 +120,7 @@ def format_summary(s):
         "  slip >= 0.1/0.2/0.3: " + " / ".join(f"{v:.1%}" for v in s["slip_frac_ge"].values())
         + f"   skewness {s['slip_skewness']:.2f}" if s["slip_skewness"] is not None else "",
     ]
-    for name, group in (("region", s["slip_by_region"]), ("class", s["slip_by_class"])):
+    for name, group in (("region", s["slip_by_region"]), ("class", s["slip_by_class"]), ("route", s.get("slip_by_route", {}))):
         for k, d in group.items():
             if d["n"]:
                 lines.append(f"  slip by {name:6s} {k:16s} n={d['n']:4d} median={d['median']:.3f} p90={d['p90']:.3f} max={d['max']:.3f}")
@@ -131,3 +134,86 @@ def format_summary(s):
         "  drives ended by: " + ", ".join(f"{k} {v}" for k, v in s["drive_ends"].items()),
     ]
     return "\n".join(lines)
+
+
+def _weighted_percentile(x, w, q):
+    order = np.argsort(x)
+    cw = np.cumsum(w[order])
+    return float(x[order][np.searchsorted(cw, q / 100.0 * cw[-1])]) if cw.size and cw[-1] > 0 else float("nan")
+
+
+def split_counts(all_stats, splits_of, *, min_per_sol=3):
+    """What each split holds for evaluation: intervals and track pixels above the training cut.
+
+    The interval cut is the 90th percentile of the training split's interval slips; the pixel cut the
+    90th percentile of its track pixels' slip (each interval weighted by its visible track pixels,
+    `track_px_per_segment` of done.json: truth range, every `TRACK_FRAME_STRIDE`-th frame).
+    """
+    split_names = [s for s in ("train", "calibration", "test") if s in set(splits_of)]
+    slip = [np.asarray(s["segment_slip"]) for s in all_stats]
+    px = [np.asarray(s.get("track_px_per_segment", np.zeros(len(a))), np.float64) for s, a in zip(all_stats, slip)]
+    train = [i for i, sp in enumerate(splits_of) if sp == "train"]
+    if not train:
+        return None
+    tr_slip = np.concatenate([slip[i] for i in train])
+    cut = float(np.percentile(tr_slip, 90))
+    px_cut = _weighted_percentile(tr_slip, np.concatenate([px[i] for i in train]), 90)
+    out = dict(interval_cut=cut, pixel_cut=px_cut, splits={})
+    for sp in split_names:
+        idx = [i for i, x in enumerate(splits_of) if x == sp]
+        hi = [int((slip[i] >= cut).sum()) for i in idx]
+        cls = sorted({c for i in idx for c, v in zip(all_stats[i]["segment_class"], slip[i]) if v >= cut})
+        p_all = float(sum(px[i].sum() for i in idx))
+        p_hi = float(sum(px[i][slip[i] >= px_cut].sum() for i in idx))
+        out["splits"][sp] = dict(sols=len(idx), intervals=int(sum(len(slip[i]) for i in idx)), above_cut=int(sum(hi)),
+                                 sols_above=int(sum(h > 0 for h in hi)), sols_with_min=int(sum(h >= min_per_sol for h in hi)),
+                                 classes_above=cls, track_px=int(p_all), track_px_above=int(p_hi),
+                                 track_px_above_frac=p_hi / p_all if p_all else None)
+    return out
+
+
+def format_split_counts(c, *, min_per_sol=3):
+    if c is None:
+        return "split counts: no training split"
+    lines = [f"splits: interval cut (train p90) {c['interval_cut']:.3f}; track-pixel cut (train pixel p90, estimated "
+             f"from truth range) {c['pixel_cut']:.3f}"]
+    for sp, d in c["splits"].items():
+        frac = d["track_px_above_frac"]
+        lines.append(f"  {sp:11s} {d['sols']:3d} sols {d['intervals']:5d} intervals, {d['above_cut']:4d} above the cut from "
+                     f"{d['sols_above']} sols ({d['sols_with_min']} with >= {min_per_sol}), classes {', '.join(d['classes_above']) or '-'}; "
+                     f"track px ~{d['track_px']:,}, above the pixel cut ~{d['track_px_above']:,}"
+                     + (f" ({frac:.1%})" if frac is not None else ""))
+    return "\n".join(lines)
+
+
+TRACK_FRAME_STRIDE = 1      # every frame (~0.04 cpu-s each at 320 x 240, a tenth of its rendering)
+
+
+def track_pixels_per_segment(tel, frames, ranges, left_model, *, stride=TRACK_FRAME_STRIDE):
+    """Visible front-wheel track pixels per VO interval, as the labels will project them (input_pipeline.labels,
+    default settings) but through the truth range, on every `stride`-th frame, scaled by `stride`."""
+    import types
+
+    from input_pipeline import labels
+    from jtrav.deploy import frames as fr
+
+    start, end = np.asarray(tel["segment_start_time"]), np.asarray(tel["segment_end_time"])
+    pos = np.asarray(tel["position"], np.float64)
+    dist = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pos, axis=0), axis=1))])
+
+    def at_time(t):
+        t = np.asarray(t, np.float64)
+        k = np.searchsorted(start, t, side="right") - 1
+        ok = (k >= 0) & (t < end[np.clip(k, 0, len(end) - 1)])
+        return np.where(ok, k, -1)
+
+    segs = types.SimpleNamespace(dist_T=dist, at_time=at_time)
+    hw = (int(left_model.height), int(left_model.width))
+    count = np.zeros(len(start), np.float64)
+    for k in range(0, len(frames["time"]), stride):
+        pose = fr.Pose(frames["position"][k], frames["quaternion"][k])
+        track, _ = labels.project_track(tel, segs, pose, left_model, hw, ranges[k].astype(np.float32),
+                                        t_image=float(frames["time"][k]))
+        s = track.seg_N[track.visible_N]
+        count += np.bincount(s[s >= 0], minlength=len(start))[: len(start)]
+    return (count * stride).round().astype(int).tolist()

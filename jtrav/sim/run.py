@@ -98,8 +98,9 @@ def simulate(out, preset="default", seed=0, sols=None, workers=1, *, holdout_reg
                     sols=[dict(name=name, region=region, split=split) for _, name, region, split in plan])
     world.files.write_json(out / "manifest.json", manifest)
     summary = realism.summarize([stats[i] for i, *_ in plan])
-    return dict(manifest=manifest, realism=summary, seconds=time.perf_counter() - t0, simulated=len(todo),
-                reused=len(plan) - len(todo))
+    counts = realism.split_counts([stats[i] for i, *_ in plan], [split for *_, split in plan])
+    return dict(manifest=manifest, realism=summary, split_counts=counts, seconds=time.perf_counter() - t0,
+                simulated=len(todo), reused=len(plan) - len(todo))
 
 
 def estimate(preset="full", seed=0, sols=None):

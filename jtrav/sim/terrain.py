@@ -118,10 +118,13 @@ def _weight_of(w_c, names, recipe):
     return w_c[rows].sum(0) if rows else np.zeros(w_c.shape[1:], np.float32)
 
 
-def make_terrain(rng, cfg, region, bounds, *, clear_xy=(0.0, 0.0), clear_r=2.5):
+def make_terrain(rng, cfg, region, bounds, *, clear_xy=(0.0, 0.0), clear_r=2.5, bias_shift=None, uphill_azimuth=None):
     """Generate the terrain of one sol over bounds = (x_min, x_max, y_min, y_max) in SITE metres.
 
     No rock lies within `clear_r` of `clear_xy`: the rover starts there (where the last drive ended).
+    The sol's route policy (planner.ROUTES) may add `bias_shift` (class -> log-odds) to the region's
+    biases (the place the operators chose to drive) and fix the azimuth of the regional tilt
+    (`uphill_azimuth`, rad: the ground rises that way).
     """
     reg = REGIONS[region]
     cell = float(cfg.grid.cell_m)
@@ -136,6 +139,8 @@ def make_terrain(rng, cfg, region, bounds, *, clear_xy=(0.0, 0.0), clear_r=2.5):
     # large scale: a planar tilt plus low-frequency relief
     tilt = np.deg2rad(rng.uniform(*reg["tilt_deg"]))
     tilt_az = rng.uniform(0, 2 * np.pi)
+    if uphill_azimuth is not None:
+        tilt_az = float(uphill_azimuth)
     relief_c = reg["relief_m"] * power_law_field(rng, cshape, cfg.grid.coarse_m, lo_m=5.0, hi_m=40.0, beta=3.5)
     relief = upsample(relief_c, shape)
     large = (np.tan(tilt) * (np.cos(tilt_az) * gx + np.sin(tilt_az) * gy)).astype(np.float32) + relief
@@ -144,12 +149,14 @@ def make_terrain(rng, cfg, region, bounds, *, clear_xy=(0.0, 0.0), clear_r=2.5):
     # out on highs (relief normalised by its amplitude)
     lows = -relief_c / max(reg["relief_m"], 1e-6)
     names = classlib.BLENDED
+    for name in bias_shift or {}:
+        classlib.get(name)
     if set(reg["bias"]) != set(names):
         raise ValueError(f"region {region!r}: bias classes {sorted(reg['bias'])} differ from the blended classes {sorted(names)}")
     score_c = []
     for name in names:
         rec = classlib.get(name)
-        s = reg["bias"][name] + 1.1 * coarse(rng.uniform(3.0, 6.0))
+        s = reg["bias"][name] + (bias_shift or {}).get(name, 0.0) + 1.1 * coarse(rng.uniform(3.0, 6.0))
         if rec.sandy:
             s = s + 0.6 * lows
         elif rec.outcrop:
@@ -173,7 +180,7 @@ def make_terrain(rng, cfg, region, bounds, *, clear_xy=(0.0, 0.0), clear_r=2.5):
     pebbles = smooth(peb, sig) * (2 * np.pi * sig * sig)
     del peb
     wind = rng.uniform(0, np.pi)
-    lam = rng.uniform(0.5, 1.5)
+    lam = rng.uniform(*reg["ripple_wavelength_m"])
     r_height = min(rng.uniform(*reg["ripple_height_m"]), lam / 8.0)
     lee = rng.uniform(0.3, 0.4)
     phase = (np.cos(wind) * gx + np.sin(wind) * gy) / lam + 0.5 * upsample(coarse(2.5), shape)

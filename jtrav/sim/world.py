@@ -34,24 +34,31 @@ def _bounds(cfg, heading, length):
 
 
 def plan_and_drive(rng, cfg, region, *, tries=4):
-    """Terrain, then a path (re-planned toward another heading when the first is too short), then physics."""
+    """Route policy, terrain, then a path (re-planned toward another heading when the planner got
+    stuck short), then physics. A drive that fault protection stopped is kept (it is what happened)."""
+    route = planner.draw_route(rng, cfg.routes[region])
+    policy = planner.ROUTES[route]
     best = None
     for attempt in range(tries):
         length = rng.uniform(*cfg.sol_length_m)
         jitter = np.deg2rad(cfg.grid.heading_jitter_deg)
         heading = rng.integers(0, 4) * np.pi / 2 + rng.uniform(-jitter, jitter)
+        uphill = heading + np.deg2rad(rng.uniform(-20.0, 20.0)) if policy["climb"] else None
         bounds = _bounds(cfg, heading, length)
-        terr = make_terrain(rng, cfg, region, bounds)
+        terr = make_terrain(rng, cfg, region, bounds, bias_shift=policy["bias"], uphill_azimuth=uphill)
         path = planner.plan(terr, (0.0, 0.0, heading), (length * np.cos(heading), length * np.sin(heading)), cfg, rng,
-                            bounds=bounds)
+                            bounds=bounds, route=route)
         ph = drive.physics(terr, path, cfg, rng)
         segs, s_wo, cum_wo = drive.segments(ph, cfg, rng)
         got = sum(sg["dist_wo"] for sg in segs)
         cand = (got, terr, path, ph, segs, s_wo, cum_wo, dict(heading_deg=float(np.rad2deg(heading)), planned_length_m=float(length),
-                                                          bounds=bounds, attempt=attempt))
+                                                          bounds=bounds, attempt=attempt, route=route))
         if best is None or got > best[0]:
             best = cand
-        if got >= 0.6 * length and len(segs) >= 2:
+        stopped = bool(segs) and segs[-1]["slip"] > cfg.drive.slip_limit
+        if stopped:
+            best = cand
+        if stopped or (got >= 0.6 * length and len(segs) >= 2):
             break
     if len(best[4]) < 1:
         raise RuntimeError(f"no drivable path in {tries} tries (region {region})")
@@ -76,7 +83,7 @@ def simulate_sol(out_dir, cfg, seed, index, region, split):
     pixel_rad = float(1.0 / np.linalg.norm(np.cross(left_m.A, left_m.H)))    # at the image centre
     scene = render.make_scene(terr, tile_m=cfg.render.tile_m)
     name = sol_name(index)
-    frames_json, sun_rows = [], []
+    frames_json, sun_rows, ranges = [], [], []
     stats_render = dict(steps=0, rays=0)
     for k in range(len(frm["time"])):
         t = float(frm["time"][k])
@@ -93,7 +100,8 @@ def simulate_sol(out_dir, cfg, seed, index, region, split):
         stem = f"{k:06d}"
         files.write_png(out / "images" / "left" / f"{stem}.png", left)
         files.write_png(out / "images" / "right" / f"{stem}.png", right)
-        files.write_npy(out / "truth" / "range" / f"{stem}.npy", rng_img.astype(np.float16))
+        ranges.append(rng_img.astype(np.float16))
+        files.write_npy(out / "truth" / "range" / f"{stem}.npy", ranges[-1])
         frames_json.append(dict(index=k, time=t, position=frm["position"][k], quaternion=frm["quaternion"][k],
                                 left=f"images/left/{stem}.png", right=f"images/right/{stem}.png",
                                 range=f"truth/range/{stem}.npy", cameras="default"))
@@ -119,7 +127,7 @@ def simulate_sol(out_dir, cfg, seed, index, region, split):
     files.write_json(out / "truth" / "config.json", dict(
         seed=int(seed), sol_index=int(index), preset=cfg.preset, config=cfg.to_dict(), region=region,
         region_params=REGIONS[region], terrain_params=terr.params, classes=list(CLASSES), geometry=geo,
-        planner=dict(end=path["reason"], goal=path["goal"], sand_preference=path["sand_preference"]),
+        planner=dict(end=path["reason"], goal=path["goal"], route=path["route"], class_cost=path["class_cost"]),
         solar_longitude_deg=ls, ltst_start_hours=ltst0))
     files.write_json(out / "sol.json", dict(
         name=name, region=region, split=split, synthetic=True, format=FORMAT, format_version=FORMAT_VERSION,
@@ -128,6 +136,7 @@ def simulate_sol(out_dir, cfg, seed, index, region, split):
         frames=len(frames_json), telemetry_samples=int(len(tel["time"])), telemetry_hz=float(cfg.drive.telemetry_hz)))
     stats = realism.sol_stats(terr, ph, segs, tel, path, cfg, region)
     stats["render"] = stats_render
+    stats["track_px_per_segment"] = realism.track_pixels_per_segment(tel, frm, ranges, left_m)
     files.write_json(out / "done.json", stats)
     return stats
 

@@ -340,3 +340,28 @@ def test_ci_world_records_its_route_policy(ci_world):
     for sol in ds.sols:
         assert sol.truth.config["planner"]["route"] in planner.ROUTES
         assert json.loads((ci_world / sol.name / "done.json").read_text())["route"] == sol.truth.config["planner"]["route"]
+
+
+def test_split_counts_count_intervals_and_pixels_above_the_training_cut():
+    from jtrav.sim import realism
+    mk = lambda slips, px, cls="sand": dict(segment_slip=slips, segment_class=[cls] * len(slips), track_px_per_segment=px)  # noqa: E731
+    stats = [mk([0.01] * 9 + [0.5], [100] * 10), mk([0.02] * 10, [100] * 10, "bedrock"),
+             mk([0.3, 0.4, 0.6, 0.01], [10, 10, 10, 970], "ripples")]
+    c = realism.split_counts(stats, ["train", "train", "test"])
+    assert c["interval_cut"] == pytest.approx(np.percentile([0.01] * 9 + [0.5] + [0.02] * 10, 90))
+    t = c["splits"]["test"]
+    assert (t["intervals"], t["above_cut"], t["sols_with_min"], t["classes_above"]) == (4, 3, 1, ["ripples"])
+    assert t["track_px"] == 1000 and t["track_px_above"] == 30
+    assert "calibration" not in c["splits"] and realism.split_counts(stats, ["test"] * 3) is None
+
+
+def test_resume_refuses_another_holdout(ci_world, tmp_path):
+    import shutil
+    from jtrav.sim.run import simulate
+    w = tmp_path / "w"
+    shutil.copytree(ci_world, w)
+    with pytest.raises(ValueError, match="holdout"):
+        simulate(w, "ci", seed=CI_WORLD_SEED, holdout_region="ripple_field", progress=False)
+    with pytest.raises(ValueError, match="not a region"):
+        simulate(tmp_path / "x", "ci", seed=CI_WORLD_SEED, holdout_region="rim_slopes", progress=False)
+    assert not (tmp_path / "x").exists()

@@ -15,7 +15,7 @@ import numpy as np
 from jtrav.deploy.cahvore import CameraModel
 
 FIXTURE = pathlib.Path(__file__).with_name("data") / "m2020_navcam_left_sol629.json"
-SENSOR_WH = (5120, 3840)             # MARS_FACTS: CMV20000, 5120 x 3840
+SENSOR_WH = (5120, 3840)             # Maki et al. 2020 (Space Sci. Rev. 216:137): CMV20000, 5120 x 3840
 SUBFRAME_FIRST = (1273, 953)         # first sample, first line of the fixture's subframe
 # Left camera centre when the head looks forward (derived, approximate): the label's centre rotated
 # -90 deg about a mast azimuth axis placed so the pair straddles it across the view direction.

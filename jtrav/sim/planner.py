@@ -1,6 +1,6 @@
 """Drive paths as a planner would choose them: arcs scored for hazards, terrain and progress.
 
-Like ENav/GESTALT (MARS_FACTS: ENav scores candidate paths of a few metres), each step scores a fan
+Like ENav/GESTALT (PIA26073: ENav scores candidate paths of ~6 m), each step scores a fan
 of constant-curvature arcs from the current pose and drives a short piece of the best one. Wheels
 never touch a rock that is a geometric hazard; rocks taller than the belly limit never pass under
 the body; a human planner's taste is in the class costs, set per sol by its route policy (`ROUTES`):

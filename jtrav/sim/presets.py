@@ -1,7 +1,7 @@
 """Presets of the synthetic world: `get_config(preset)` -> ml_collections.ConfigDict.
 
 `ci` is a few seconds in all, `default` is the main job's world (~2-3 min on 2 cores), `full` is
-paper scale (~500 sols, ~43,000 stereo pairs). Every number that comes from MARS_FACTS is cited in
+paper scale (~500 sols, ~43,000 stereo pairs). Every sourced number is cited to its primary source in
 docs/sim.md; the rest are modelling choices, marked there as approximations.
 """
 
@@ -62,13 +62,13 @@ def _base() -> ml_collections.ConfigDict:
     ))
     c.rocks = ml_collections.ConfigDict(dict(
         d_min_m=0.10, d_max_m=1.5,     # listed rocks; smaller stones are gravel roughness
-        height_ratio=(0.45, 0.1),      # rock height / D ~ N(mean, sd), MARS_FACTS: ~0.5 D, unverified
+        height_ratio=(0.45, 0.1),      # rock height / D ~ N(mean, sd): ~0.5 D, no primary source (docs/sim.md)
         belly_limit_m=0.25,            # rocks taller than this may not pass under the belly
     ))
     c.camera = ml_collections.ConfigDict(dict(
         bin=32,                 # binning of the 5120 x 3840 NavCam field
         pitch_deg=28.0,         # mast elevation below the horizon for drive imaging
-        baseline_m=0.4244,      # MARS_FACTS (derived from JPL's models)
+        baseline_m=0.4244,      # derived from JPL's NavCam models (m2020-urdf-models)
         bits=8,                 # 8 -> 8-bit PNG; 12 -> 12-bit values in a 16-bit PNG
     ))
     c.render = ml_collections.ConfigDict(dict(
@@ -80,7 +80,7 @@ def _base() -> ml_collections.ConfigDict:
         read_noise=1.5, full_well=4000.0, exposure_target=0.72,   # in DN of a 12-bit sensor
     ))
     c.drive = ml_collections.ConfigDict(dict(
-        wheel_speed_mps=0.042,  # MARS_FACTS: maximum wheel speed 4.2 cm/s
+        wheel_speed_mps=0.042,  # maximum wheel speed 4.2 cm/s (JPL Robotics, Mars 2020 Mobility)
         stop_s=4.0,             # stop at each imaging position
         frame_spacing_m=1.0,    # one stereo pair per metre of wheel odometry
         telemetry_hz=8.0,

@@ -21,7 +21,7 @@ HAZE_M = 400.0               # extinction length of the dusty air for the far fi
 
 
 # ---------------------------------------------------------------- the sun at Jezero
-# MARS_FACTS: latitude 18.44 N, obliquity 25.19 deg. Spherical astronomy with local true solar time
+# Jezero at latitude 18.44 N, Mars obliquity 25.19 deg. Spherical astronomy with local true solar time
 # (LTST): declination sin(d) = sin(eps) sin(Ls), hour angle 15 deg per Mars hour from noon.
 # SITE frame: x north, y east, z down.
 JEZERO_LATITUDE_DEG = 18.44
@@ -49,7 +49,7 @@ def sun_vector_site(el_deg, az_deg):
 def diffuse_fraction(el_deg):
     """Diffuse share of the horizontal irradiance at dust optical depth ~0.5.
 
-    MARS_FACTS (derived from Appelbaum and Flood's tables): ~0.33 with the sun at the zenith, ~0.53 at
+    Derived from Appelbaum and Flood's tables of Martian surface irradiance: ~0.33 with the sun at the zenith, ~0.53 at
     60 deg from the zenith; linear in zenith angle between (and clipped beyond) those points.
     """
     zen = 90.0 - np.asarray(el_deg, dtype=np.float64)

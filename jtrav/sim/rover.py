@@ -1,7 +1,7 @@
 """Perseverance-like rocker-bogie rover: geometry and the quasi-static pose on a height map.
 
 Geometry (rover frame x forward, y right, z down, origin on the ground under the middle axle)
-from MARS_FACTS (derived from JPL's m2020 URDF): wheel centres, rocker and bogie pivots, wheel
+(derived from JPL's m2020 URDF, nasa-jpl/m2020-urdf-models): wheel centres, rocker and bogie pivots, wheel
 diameter 52.5 cm (NASA), width 0.33 m. The differential makes the two rockers turn by opposite
 angles; each bogie turns freely on its rocker. Six wheel contacts then fix the six unknowns
 (height, roll, pitch, rocker angle, two bogie angles) for a given (x, y, yaw).

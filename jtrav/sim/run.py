@@ -64,9 +64,9 @@ def simulate(out, preset="default", seed=0, sols=None, workers=1, *, holdout_reg
     `holdout_region`: every sol of that region is test (domain-shift evaluation); the others train/calib.
     """
     cfg = resolve_config(preset, sols)
+    plan = assign_sols(cfg, seed, holdout_region=holdout_region)      # checks the region before writing anything
     out = pathlib.Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    plan = assign_sols(cfg, seed, holdout_region=holdout_region)
     ident = _identity(cfg, seed, holdout_region)
     id_path = out / "simulation.json"
     if id_path.exists():

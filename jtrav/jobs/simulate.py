@@ -11,10 +11,12 @@ def _parser():
         prog="launch.py simulate",
         description="Simulate a Perseverance-like rover driving synthetic Mars terrain and write M2020-format "
                     "sols (NavCam stereo pairs, 8 Hz telemetry, camera models) with ground truth under each "
-                    "sol's truth/. Same seed, same bytes. Finished sols (done.json) are kept on a rerun.")
+                    "sol's truth/. Same seed, same bytes. Finished sols (done.json) are kept on a rerun. Prints "
+                    "realism figures and, per split, the intervals and track pixels above the training cut.")
     p.add_argument("--out", required=True, help="output folder (created; a rerun resumes it)")
     p.add_argument("--preset", choices=PRESETS, default="default",
-                   help="ci: 3 small sols, seconds; default: 14 sols, the main job's world (~1-3 min on 2 cores); "
+                   help="ci: 3 small sols, seconds; default: 40 sols (~830 stereo pairs), the main job's world "
+                        "(~4.5 cpu-min, ~2.5 min on 2 free cores); "
                         "full: paper scale, 500 sols (asks for --yes)")
     p.add_argument("--seed", type=int, default=0, help="world seed (default 0)")
     p.add_argument("--sols", type=int, default=None, help="number of sols (default: the preset's)")

@@ -256,7 +256,7 @@ def evaluation_tables(test, calib, *, slip_threshold, threshold, ecfg=None, clas
                 elif prior_rows.get((set_name, name), {}).get("threshold") is not None:
                     thr, how = float(prior_rows[(set_name, name)]["threshold"]), "run"
             ranked = jm.Ranked(sign * s, unsafe, threshold=thr)
-            boot_BxK = boot.run(ranked.stats, tp["sol"][sel])
+            boot_BxK = boot.ranked(ranked, tp["sol"][sel])
             results[(set_name, name)] = boot_BxK
             keys = PROTOCOL_METRICS if set_name == "protocol" else RANK_METRICS
             idx = [jm.RANKED_KEYS.index(k) for k in keys]
@@ -268,10 +268,10 @@ def evaluation_tables(test, calib, *, slip_threshold, threshold, ecfg=None, clas
             if set_name == "slip":
                 rank_score = tp["q"][sel, 1] if name == "model" else sign * s
                 pair = jm.RankedPair(rank_score, tp["slip"][sel])
-                sp_boot = boot.run(lambda w: [pair.rho(w)], tp["sol"][sel])[:, 0]
+                sp_boot = boot.spearman(pair, tp["sol"][sel])
                 imean, islip, isol = _intervals(tp, sel, rank_score)
                 ipair = jm.RankedPair(imean, islip)
-                ip_boot = boot.run(lambda w: [ipair.rho(w)], isol)[:, 0]
+                ip_boot = boot.spearman(ipair, isol)
                 results[(set_name, name, "spearman")] = np.stack([sp_boot, ip_boot], 1)
                 row.update(spearman=pair.rho(), ci_spearman=list(jm.interval(sp_boot)),
                            spearman_intervals=ipair.rho(), ci_spearman_intervals=list(jm.interval(ip_boot)),

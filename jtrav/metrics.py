@@ -235,6 +235,61 @@ class Ranked:
         return out
 
 
+    def many(self, counts_BxG, group_N) -> np.ndarray:
+        """B x len(RANKED_KEYS): `stats` under weight_N = counts_BxG[b, group_N] for every b at once.
+
+        Exact, and independent of N per resample: per-sol cumulative counts at the tie groups that
+        hold a positive (AP and max-F1 change only there), a G x G matrix of (positive of sol a,
+        negative of sol b) pair wins for AUROC, and per-sol alarm counts for P / R / F1."""
+        C = np.asarray(counts_BxG, np.float64)
+        B, G = C.shape
+        out = np.full((B, len(RANKED_KEYS)), np.nan)
+        if self.n == 0:
+            return out
+        g_sorted = np.asarray(group_N)[self.order]
+        pos_rows = np.flatnonzero(self.pos > 0)
+        grp_of_row = np.searchsorted(self.ends, np.arange(self.n))  # tie group of each sorted row
+        kp = np.unique(grp_of_row[pos_rows])  # tie groups holding a positive
+        end_k, prev_k = self.ends[kp], np.where(kp > 0, self.ends[np.maximum(kp - 1, 0)], -1)
+        CP, CPprev, CN, CNprev = (np.zeros((kp.size, G)) for _ in range(4))
+        tot_p, tot_n, alarm_p, alarm_n = (np.zeros(G) for _ in range(4))
+        for g in range(G):
+            in_g = g_sorted == g
+            cp, cn = np.cumsum(self.pos * in_g), np.cumsum((1 - self.pos) * in_g)
+            CP[:, g], CN[:, g] = cp[end_k], cn[end_k]
+            CPprev[:, g] = np.where(prev_k >= 0, cp[np.maximum(prev_k, 0)], 0)
+            CNprev[:, g] = np.where(prev_k >= 0, cn[np.maximum(prev_k, 0)], 0)
+            tot_p[g], tot_n[g] = cp[-1], cn[-1]
+            if self.n_alarm:
+                alarm_p[g], alarm_n[g] = cp[self.n_alarm - 1], cn[self.n_alarm - 1]
+        P, N = C @ tot_p, C @ tot_n
+        # AUROC: a positive in group k beats the negatives after k and ties half of those in k
+        M_GxG = (CP - CPprev).T @ ((tot_n[None] - CN) + 0.5 * (CN - CNprev))
+        with np.errstate(invalid="ignore", divide="ignore"):
+            auc = np.einsum("bg,gh,bh->b", C, M_GxG, C) / (P * N)
+        out[:, 0] = np.where((P > 0) & (N > 0), auc, np.nan)
+        CT, dP = CP + CN, CP - CPprev  # rows at or above each positive group; its positives
+        step = max(1, int(2e6 // max(kp.size, 1)))
+        for lo in range(0, B, step):
+            c = C[lo:lo + step].T  # G x b
+            tp, tot = CP @ c, CT @ c
+            p = P[lo:lo + step]
+            prec = np.divide(tp, tot, out=np.zeros_like(tp), where=tot > 0)
+            ap = np.einsum("kb,kb->b", dP @ c, prec)
+            f1 = (np.max(np.divide(2 * tp, p[None] + tot, out=np.zeros_like(tp), where=p[None] + tot > 0), axis=0)
+                  if kp.size else np.zeros(len(p)))
+            with np.errstate(invalid="ignore", divide="ignore"):
+                out[lo:lo + step, 1] = np.where(p > 0, ap / p, np.nan)
+            out[lo:lo + step, 2] = np.where(p > 0, f1, np.nan)
+        if self.n_alarm is not None:
+            a_tp, a_fp = C @ alarm_p, C @ alarm_n
+            with np.errstate(invalid="ignore", divide="ignore"):
+                out[:, 3] = np.where(a_tp + a_fp > 0, a_tp / (a_tp + a_fp), np.nan)
+                out[:, 4] = np.where(P > 0, a_tp / P, np.nan)
+                out[:, 5] = np.where(P > 0, 2 * a_tp / (P + a_tp + a_fp), np.nan)
+        return out
+
+
 class RankedPair:
     """Spearman rho of (x, y) under per-row weights, both sorted once.
 
@@ -269,6 +324,46 @@ class RankedPair:
         return float(np.sum(w * dx * dy) / np.sqrt(vx * vy))
 
 
+    def many(self, counts_BxG, group_N) -> np.ndarray:
+        """B values of `rho` under weight_N = counts_BxG[b, group_N], all at once and exactly.
+
+        A row's weighted mid-rank is linear in the per-sol counts c: R_i = A_i . c + 1/2, with
+        A_ig = (rows of sol g below x_i) + (rows of sol g tied with x_i) / 2. So every weighted sum
+        of the correlation is a polynomial in c of degree <= 3 whose coefficients (G x G x G at
+        most) are summed once over the rows."""
+        C = np.asarray(counts_BxG, np.float64)
+        B, G = C.shape
+        if self.n < 2:
+            return np.full(B, np.nan)
+        grp = np.asarray(group_N)
+        A = []
+        for gid in self.groups:  # x then y, as dense tie-group ranks 0..T-1
+            T = int(gid.max()) + 1
+            cnt_TxG = np.zeros((T, G))
+            np.add.at(cnt_TxG, (gid, grp), 1.0)
+            below_TxG = np.cumsum(cnt_TxG, axis=0) - cnt_TxG
+            A.append(below_TxG[gid] + 0.5 * cnt_TxG[gid])
+        Ax, Ay = A
+        n_g = np.bincount(grp, minlength=G).astype(np.float64)
+        Sx = np.stack([Ax[grp == g].sum(0) for g in range(G)])  # G x G: sol of the row, count
+        Sy = np.stack([Ay[grp == g].sum(0) for g in range(G)])
+        Q = {k: np.stack([a[grp == g].T @ b[grp == g] for g in range(G)])
+             for k, (a, b) in {"xy": (Ax, Ay), "xx": (Ax, Ax), "yy": (Ay, Ay)}.items()}
+        W = C @ n_g
+        quad = lambda M: np.einsum("bg,gh,bh->b", C, M, C)
+        cub = lambda T: np.einsum("bg,bh,bk,ghk->b", C, C, C, T, optimize=True)
+        sx, sy = quad(Sx) + 0.5 * W, quad(Sy) + 0.5 * W
+        sxy = cub(Q["xy"]) + 0.5 * quad(Sx + Sy) + 0.25 * W
+        sxx = cub(Q["xx"]) + quad(Sx) + 0.25 * W
+        syy = cub(Q["yy"]) + quad(Sy) + 0.25 * W
+        with np.errstate(invalid="ignore", divide="ignore"):
+            cov = sxy / W - sx * sy / W**2
+            vx, vy = sxx / W - (sx / W) ** 2, syy / W - (sy / W) ** 2
+            rho = cov / np.sqrt(vx * vy)
+            tiny = 1e-9 * (W**2)
+        return np.where((W > 0) & (vx > tiny) & (vy > tiny), np.clip(rho, -1, 1), np.nan)
+
+
 class SolBootstrap:
     """Resamples of whole sols (with replacement), shared by every statistic of one evaluation.
 
@@ -294,10 +389,22 @@ class SolBootstrap:
     def n_distinct(self) -> int:
         return len(self._uniq)
 
-    def run(self, stat, sol_N) -> np.ndarray:
+    def _positions(self, sol_N):
         pos_N = np.searchsorted(self.sols, np.asarray(sol_N))
         if pos_N.size and (pos_N.max() >= self.sols.size or np.any(self.sols[pos_N] != np.asarray(sol_N))):
             raise ValueError("SolBootstrap.run: sol_N holds a sol that is not one of the resampled sols")
+        return pos_N
+
+    def ranked(self, ranked: "Ranked", sol_N) -> np.ndarray:
+        """B x len(RANKED_KEYS) resample values of a Ranked score (its rows' sols `sol_N`)."""
+        return ranked.many(self._uniq, self._positions(sol_N))[self._inv]
+
+    def spearman(self, pair: "RankedPair", sol_N) -> np.ndarray:
+        """B resample values of a RankedPair's rho."""
+        return pair.many(self._uniq, self._positions(sol_N))[self._inv]
+
+    def run(self, stat, sol_N) -> np.ndarray:
+        pos_N = self._positions(sol_N)
         vals = np.array([np.atleast_1d(np.asarray(stat(u[pos_N].astype(np.float64)), np.float64))
                          for u in self._uniq])
         return vals[self._inv]

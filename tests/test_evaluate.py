@@ -107,22 +107,6 @@ def test_unsafe_is_the_passed_training_cut_inclusive():
     assert unsafe[:5].all() and unsafe[len(test["slip"]):].all()
 
 
-def test_slip_quantile_reads_the_named_split_only():
-    from jtrav.train import slip_quantile
-
-    slips = {"train": np.linspace(0, 1, 101), "calib": np.full(50, 5.0), "test": np.full(50, 7.0)}
-
-    class Stub:
-        dir = "stub"
-
-        def loader(self, split, **_):
-            s = slips[split].astype(np.float32)
-            return iter([{"track_slip": s[None], "track_mask": np.ones((1, s.size), bool),
-                          "example_mask": np.ones(1, bool)}])
-
-    assert slip_quantile(Stub(), "train", 0.9)[0] == pytest.approx(0.9)
-
-
 def test_protocol_point_values_match_hazard_metrics_and_references_are_oriented(preds):
     test, calib = preds
     m = _metrics(test, calib)
@@ -342,3 +326,18 @@ def test_raw_sols_get_features_with_the_runs_settings_under_the_workdir(tmp_path
     (feats / "metadata.json").write_text(json.dumps({"settings": {}}))
     with pytest.raises(ValueError, match="settings.encoder"):
         je.features_for_raw(tmp_path / "run", {"data_dir": str(feats)}, raw)
+
+
+def test_the_cut_is_the_training_splits_p90_of_every_stored_pixel(tiny_run):
+    from experiments.smoke import get_config
+    from jtrav.data import Source
+    from jtrav.train import slip_quantile
+
+    root, stored = tiny_run
+    config = get_config()
+    config.data.dir = str(root)
+    cut, n = slip_quantile(Source(config.data), "train", 0.9)
+    train = np.concatenate([e["track_slip"] for e in stored["train"]])
+    assert n == train.size and cut == pytest.approx(np.quantile(train, 0.9))
+    for split in ("calib", "test"):  # the other splits would give another cut
+        assert np.quantile(np.concatenate([e["track_slip"] for e in stored[split]]), 0.9) != pytest.approx(cut)

@@ -225,11 +225,34 @@ def test_bootstrap_of_many_distinct_resamples_is_fast():
     import time
 
     rng = np.random.default_rng(1)
-    sols = rng.integers(0, 30, size=50_000)  # 30 sols: every resample is distinct
+    sols = rng.integers(0, 12, size=100_000)  # 12 sols: every resample is distinct
     score, unsafe = _tied(rng, sols.size)
     score = score + rng.uniform(size=sols.size) * 1e-3
     r = metrics.Ranked(score, unsafe, threshold=0.5)
-    boot = metrics.SolBootstrap(sols, n_boot=200, seed=0)
-    t0 = time.perf_counter()
-    boot.run(r.stats, sols)
-    assert time.perf_counter() - t0 < 10  # measured ~3 ms a resample of 50k rows (2 shared cores)
+    p = metrics.RankedPair(score, rng.uniform(size=sols.size))
+    boot = metrics.SolBootstrap(sols, n_boot=1000, seed=0)
+    assert boot.n_distinct == 1000
+    t0 = time.process_time()  # CPU time: the machine is shared
+    boot.ranked(r, sols)
+    boot.spearman(p, sols)
+    # measured 0.9 s of CPU (one thread) for both; the O(N)-per-resample path took ~15 s
+    assert time.process_time() - t0 < 8
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_all_resamples_at_once_equal_one_at_a_time(seed):
+    # Ranked.many / RankedPair.many (the bootstrap's fast path) against the per-weight O(N) versions,
+    # themselves checked against scikit-learn / SciPy above; ties, empty sols and one-class resamples
+    rng = np.random.default_rng(seed)
+    sol = rng.integers(0, 5, 300)
+    score, unsafe = _tied(rng, 300)
+    unsafe[sol == 4] = False  # a sol without any unsafe row: resamples of it alone have no AUROC
+    boot = metrics.SolBootstrap(sol, n_boot=60, seed=seed)
+    r = metrics.Ranked(score, unsafe, threshold=0.5)
+    slow, fast = boot.run(r.stats, sol), boot.ranked(r, sol)
+    assert np.array_equal(np.isnan(slow), np.isnan(fast))
+    np.testing.assert_allclose(fast[np.isfinite(fast)], slow[np.isfinite(slow)], rtol=0, atol=1e-12)
+    x, y = np.round(rng.uniform(size=300), 1), np.round(rng.normal(size=300))
+    p = metrics.RankedPair(x, y)
+    slow, fast = boot.run(lambda w: [p.rho(w)], sol)[:, 0], boot.spearman(p, sol)
+    np.testing.assert_allclose(fast, slow, rtol=0, atol=1e-10)

@@ -9,6 +9,12 @@ zeroed before any arithmetic, so neither their values (even NaN or inf) nor thei
 the loss or its gradient. Features are used as given (the model L2-normalises them). Sums run in
 float32 at least (bf16 features are upcast).
 
+Accuracy: every sum of exponentials is exact to rounding whatever the spread of the logits (any
+temperature), in float32 as in float64. mask_loss and multimodal_loss use log-sum-exp. rank_loss
+sums in linear space (a 1024 x 1024 cumsum is ~30x faster than lax.cumlogsumexp on CPU) with a
+shift per row, and sums again, with lower shifts, the denominators whose terms that shift would
+underflow; the `rank_loss` docstring gives the rule and what it costs.
+
 Edge cases, chosen so that a batch without the needed rows contributes nothing rather than NaN:
 - `rank_loss`: fewer than 2 valid rows -> 0 (no pairs). No valid negatives (M = 0 or all masked)
   -> the negatives' term vanishes from the denominators (their sum is empty, i.e. 0).
@@ -23,6 +29,7 @@ In each "-> 0" case the gradient is exactly zero as well. A valid row holding Na
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import jax
@@ -125,6 +132,67 @@ def _suffix_sum(x_PxP):
     return jnp.flip(jnp.cumsum(jnp.flip(x_PxP, axis=1), axis=1), axis=1)
 
 
+# Sums of exponentials in linear space, exact for any spread of the logits. A sum is kept once its
+# value, after shifting the row, is >= e^-W: what underflowed (terms < tiny, e^-87 in float32) is
+# then < P e^-_MARGIN of it, far below rounding.
+_MARGIN = 47.0
+# Shifted terms outside every range still being summed are capped at e^_CAP so that no cumsum
+# overflows; the terms inside those ranges are <= e^-1 (see _log_range_sums), never capped.
+_CAP = 10.0
+# A guard only: finite rows settle within 1 + spread / (W - 1) passes; any query still pending
+# after this many comes back NaN rather than wrong.
+_MAX_PASSES = 10_000
+
+
+def _window(dtype):
+    """W: 40 in float32, 661 in float64."""
+    return -math.log(jnp.finfo(dtype).tiny) - _MARGIN
+
+
+def _log_range_sums(x_PxP, valid_PxP, range_sums):
+    """log(range_sums(e^x)) for every valid query, exact to rounding for any spread of x.
+
+    `range_sums(e_PxP, live_PxP)` maps P x P terms to P x P query sums, each the sum of a range
+    of its row's terms; queries not `live` (None: all are) may give anything.
+
+    The first pass shifts each row by its max and sums in linear space (cumsums are many times
+    faster than log-space scans on CPU). A query whose shifted sum is below e^-W may have lost
+    terms to underflow: it stays pending. Its sum bounds its range's largest term from above
+    (by tiny where everything underflowed), so the next pass shifts each row down to the
+    largest such bound among its pending queries (+1 for rounding): no pending term then
+    exceeds e^-1, and each pass lowers the shift by at least W - 1 while staying at or above
+    every pending query's largest term, so a query settles within (row max - its largest
+    logit) / (W - 1) passes. Rows whose logits spread less than W never take a second pass.
+    """
+    dtype = x_PxP.dtype
+    W, tiny, neg = _window(dtype), jnp.finfo(dtype).tiny, _neg_big(dtype)
+    m_Px1 = jnp.max(x_PxP, axis=1, keepdims=True)
+    lin_PxP = range_sums(jnp.exp(x_PxP - m_Px1), None)
+    out_PxP = jnp.log(jnp.maximum(lin_PxP, tiny)) + m_Px1
+    pending_PxP = valid_PxP & (lin_PxP < math.exp(-W))  # a NaN sum is settled: it must show
+
+    def more(carry):
+        return jnp.any(carry[1]) & (carry[3] < _MAX_PASSES)
+
+    def again(carry):
+        # Everything here depends on the pass (shift, pending queries), which also keeps XLA
+        # from hoisting loop-invariant P x P temporaries out of the loop and holding them.
+        out_PxP, pending_PxP, s_Px1, k, lin_PxP = carry
+        bound_PxP = jnp.log(jnp.maximum(lin_PxP, tiny)) + 1
+        row_Px1 = jnp.any(pending_PxP, axis=1, keepdims=True)
+        s_Px1 = s_Px1 + jnp.where(
+            row_Px1, jnp.max(jnp.where(pending_PxP, bound_PxP, neg), axis=1, keepdims=True), 0)
+        lin_PxP = range_sums(jnp.exp(jnp.minimum(x_PxP - s_Px1, _CAP)), pending_PxP)
+        # an infinite shift (an infinite logit) would never settle: let it show instead
+        done_PxP = pending_PxP & (~(lin_PxP < math.exp(-W)) | ~jnp.isfinite(s_Px1))
+        out_PxP = jnp.where(done_PxP, jnp.log(jnp.maximum(lin_PxP, tiny)) + s_Px1, out_PxP)
+        return out_PxP, pending_PxP & ~done_PxP, s_Px1, k + 1, lin_PxP
+
+    out_PxP, pending_PxP, *_ = lax.while_loop(
+        more, again, (out_PxP, pending_PxP, m_Px1, 0, lin_PxP))
+    return jnp.where(pending_PxP, jnp.nan, out_PxP)
+
+
 @jax.custom_vjp
 def _rank_log_dens(l_PxP, lse_neg_P, s_P, fv_P, pair_PxP):
     """sum over valid pairs (i, j) of log(sum_{k in S_ij} e^{l_ik} + e^{lse_neg_i}).
@@ -142,40 +210,51 @@ def _rank_log_dens_fwd(l_PxP, lse_neg_P, s_P, fv_P, pair_PxP):
     # d_ij = 0 the two cover every k and meet only at q = i, whose term is 0.
     a_PxP = _rows_searchsorted(left_PxP, -d_PxP, "right")
     b_PxP = _rows_searchsorted(right_PxP, d_PxP, "left")
-    # Linear-space sums after subtracting the row max: several times faster than log-space
-    # scans and exact to rounding while a row's logits span < ~80 (float32 exp range), e.g.
-    # unit features with temperature >= 0.025. Prefix and suffix are summed separately (a
-    # suffix as total - prefix would cancel catastrophically).
-    m_Px1 = jnp.max(l_PxP, axis=1, keepdims=True)
-    e_PxP = jnp.exp(l_PxP - m_Px1)
-    lin_PxP = (jnp.where(a_PxP > 0, _gather(jnp.cumsum(e_PxP, axis=1), a_PxP - 1), 0)
-               + jnp.where(b_PxP < P, _gather(_suffix_sum(e_PxP), b_PxP), 0))
-    # S_ij holds j, so the sum is at least e^{l_ij}: the bound acts only if float32 underflow
-    # emptied it (the gradient then treats it as exact).
-    log_den_PxP = jnp.maximum(jnp.log(jnp.maximum(lin_PxP, jnp.finfo(l_PxP.dtype).tiny))
-                              + m_Px1, l_PxP)
+
+    def ranges(live_PxP):  # queries not live get empty ranges
+        if live_PxP is None:
+            return a_PxP, b_PxP
+        return jnp.where(live_PxP, a_PxP, 0), jnp.where(live_PxP, b_PxP, P)
+
+    # Prefix and suffix are summed separately (a suffix as total - prefix would cancel).
+    def range_sums(e_PxP, live_PxP):
+        a_PxP, b_PxP = ranges(live_PxP)
+        return (jnp.where(a_PxP > 0, _gather(jnp.cumsum(e_PxP, axis=1), a_PxP - 1), 0)
+                + jnp.where(b_PxP < P, _gather(_suffix_sum(e_PxP), b_PxP), 0))
+
+    log_den_PxP = _log_range_sums(l_PxP, pair_PxP, range_sums)
     log_den_PxP = jnp.logaddexp(log_den_PxP, lse_neg_P[:, None])
     total = jnp.sum(jnp.where(pair_PxP, log_den_PxP, 0))
-    return total, (e_PxP, m_Px1, log_den_PxP, lse_neg_P, s_P, fv_P, pair_PxP)
+    # -log den, the log of the backward pass's terms, kept instead of log den: one P x P less
+    y_PxP = jnp.where(pair_PxP, -log_den_PxP, _neg_big(l_PxP.dtype))
+    return total, (l_PxP, y_PxP, lse_neg_P, s_P, fv_P, pair_PxP)
 
 
 def _rank_log_dens_bwd(res, g):
     """d/dl_iq = e^{l_iq} sum_{j : q in S_ij} 1/den_ij, where q in S_ij <=> d_ij <= d_iq.
 
     {j : d_ij <= d_iq} is an interval [lo, hi] around i, so the sum is a suffix of the left run
-    plus a prefix of the right run, each a cumsum that starts at i (no cancellation).
+    plus a prefix of the right run, each a cumsum that starts at i (no cancellation), formed
+    by _log_range_sums like the denominators: the 1/den_ij spread as widely as they do.
     """
-    e_PxP, m_Px1, log_den_PxP, lse_neg_P, s_P, fv_P, pair_PxP = res
-    P = e_PxP.shape[0]
+    l_PxP, y_PxP, lse_neg_P, s_P, fv_P, pair_PxP = res
+    P = l_PxP.shape[0]
     d_PxP, left_PxP, right_PxP = _run_keys(s_P, fv_P)
     lo_PxP = _rows_searchsorted(left_PxP, -d_PxP, "left")
     hi_PxP = _rows_searchsorted(right_PxP, d_PxP, "right") - 1
-    w_PxP = jnp.where(pair_PxP, g * jnp.exp(jnp.where(pair_PxP, m_Px1 - log_den_PxP, 0)), 0)
     q_1xP, i_Px1 = jnp.arange(P)[None, :], jnp.arange(P)[:, None]
-    c_PxP = (_gather(_suffix_sum(jnp.where(q_1xP <= i_Px1, w_PxP, 0)), lo_PxP)
-             + _gather(jnp.cumsum(jnp.where(q_1xP >= i_Px1, w_PxP, 0), axis=1), hi_PxP))
-    dl_PxP = jnp.where(pair_PxP, e_PxP * c_PxP, 0)
-    dneg_P = jnp.sum(jnp.where(pair_PxP, g * jnp.exp(lse_neg_P[:, None] - log_den_PxP), 0), 1)
+
+    def range_sums(w_PxP, live_PxP):
+        lo, hi = lo_PxP, hi_PxP
+        if live_PxP is not None:  # queries not live get the empty range [i, i]
+            lo, hi = jnp.where(live_PxP, lo, i_Px1), jnp.where(live_PxP, hi, i_Px1)
+        return (_gather(_suffix_sum(jnp.where(q_1xP <= i_Px1, w_PxP, 0)), lo)
+                + _gather(jnp.cumsum(jnp.where(q_1xP >= i_Px1, w_PxP, 0), axis=1), hi))
+
+    log_c_PxP = _log_range_sums(y_PxP, pair_PxP, range_sums)
+    # e^{l_iq} / den_ij <= 1 for each j summed (q in S_ij), so this stays <= P.
+    dl_PxP = jnp.where(pair_PxP, g * jnp.exp(jnp.where(pair_PxP, log_c_PxP + l_PxP, 0)), 0)
+    dneg_P = jnp.sum(jnp.where(pair_PxP, g * jnp.exp(lse_neg_P[:, None] + y_PxP), 0), 1)
     return dl_PxP, dneg_P, None, None, None
 
 
@@ -196,8 +275,18 @@ def rank_loss(f_PxD, s_P, n_MxD, *, temperature, f_mask_P=None, n_mask_M=None):
     e^{l_iq} give each denominator. This equals sorting each anchor's row by distance (that order
     is the merge of the two runs) without P row sorts, which dominate the time on CPU. The
     gradient is written by hand (_rank_log_dens_bwd) to keep memory at a few P x P arrays.
-    Sums run in linear space after subtracting each row's max logit: exact to rounding while a
-    row's logits span less than ~80 in float32 (unit features: temperature >= 0.025).
+
+    Accuracy, for any temperature: each denominator, and each sum over j in the gradient, is a
+    sum of positive terms formed in linear space (relative error ~log2(P) eps) after shifting
+    its row. The first pass shifts by the row's max logit; a sum is kept where its shifted value
+    is >= e^-W (W = -log(tiny) - 47: 40 in float32, 661 in float64), so what underflowed is
+    < P e^-47 of it. The others are summed again, their row shifted down to what their last sum
+    bounds their largest logit by: one more pass per ~W of a row's logit spread. Unit features
+    spread <= 2/t: one pass for t >= 0.05, five at t = 0.01 (measured, half-circle layout), the
+    same under jit and vmap (the passes are a while_loop). Against float64 (tests/test_losses.py:
+    t in {0.01, 0.02, 0.1}, P in {2, 64, 1024}, M in {0, 16}, with ties and padding) float32 is
+    within 1e-4 on the value and 1e-3 on the gradient (relative to its largest component);
+    measured <= 2e-5 and <= 4e-5. What remains is float32 rounding of the logits themselves.
     """
     f_PxD, n_MxD, fv_P, nv_M, dtype = _prepare(f_PxD, n_MxD, f_mask_P, n_mask_M)
     s_P = _rows(s_P, 1, "s_P")

@@ -237,6 +237,150 @@ def test_rank_jit_vmap_and_grad_as_in_the_train_step():
     assert np.all(np.asarray(gf)[~fm] == 0)
 
 
+# ---------------------------------------------------------------- rank loss at low temperature
+def ref_rank_np(f, s, n, t):
+    """ref_rank vectorised per anchor, with its gradient (float64). Returns (value, gf, gn).
+
+    Per anchor i, S_ij depends on j only through d_ij = |s_i - s_j|: for each distinct distance
+    u, in_S[u, k] = k != i and d_ik >= u, den_u = sum_k in_S[u, k] e^{l_ik} + sum_m e^{l_in_m},
+    den_ij = den_{d_ij}. dL/dl_iq = (sum_j [q in S_ij] e^{l_iq} / den_ij - [q != i]) / (P(P-1))
+    and dL/dln_im = sum_{j != i} e^{ln_im} / den_ij / (P(P-1)); then l = f f^T / t and
+    ln = f n^T / t. O(P^2 U) for U distinct slips: seconds at P = 1024.
+    """
+    P, M = len(f), len(n)
+    l, ln = f @ f.T / t, f @ n.T / t
+    g_PxP, gn_PxM, total = np.zeros((P, P)), np.zeros((P, M)), 0.0
+    for i in range(P):
+        off = np.arange(P) != i
+        d = np.abs(s[i] - s)
+        u_U, j_to_u = np.unique(d, return_inverse=True)
+        in_S = (d[None, :] >= u_U[:, None]) & off[None, :]
+        top = max(l[i, off].max(), ln[i].max() if M else -np.inf)  # e^{l - top}: no overflow
+        e, en = np.where(off, np.exp(l[i] - top), 0), np.exp(ln[i] - top)
+        den = (in_S @ e + en.sum())[j_to_u]
+        total += np.sum(np.where(off, np.log(den) + top - l[i], 0))
+        w = np.where(off, 1 / den, 0)
+        # q in S_ij <=> d_ij <= d_iq: sum w over the j of each distance, then over u <= d_iq
+        g_PxP[i] = e * (in_S.T @ np.bincount(j_to_u, w, len(u_U))) - off
+        gn_PxM[i] = en * w.sum()
+    scale = 1 / (P * (P - 1))
+    gf = ((g_PxP + g_PxP.T) @ f + gn_PxM @ n) * scale / t
+    return total * scale, gf, gn_PxM.T @ f * scale / t
+
+
+def test_vectorised_reference_matches_the_loop_and_finite_differences():
+    rng = np.random.default_rng(20)
+    f, n = unit_rows(rng, 7, 3), unit_rows(rng, 2, 3)
+    s = np.array([0.25, 0.5, 0.5, 0.0, 0.75, 0.25, 1.0])  # ties, and ties across sides of 0.5
+    t = 0.05
+    v, gf, gn = ref_rank_np(f, s, n, t)
+    np.testing.assert_allclose(v, ref_rank(f, s, n, t), rtol=1e-12)
+    eps = 1e-6
+    for x, g in ((f, gf), (n, gn)):
+        for idx in np.ndindex(x.shape):
+            x[idx] += eps
+            up = ref_rank(f, s, n, t)
+            x[idx] -= 2 * eps
+            fd = (up - ref_rank(f, s, n, t)) / (2 * eps)
+            x[idx] += eps
+            np.testing.assert_allclose(g[idx], fd, rtol=1e-4, atol=1e-6)
+
+
+def half_circle(rng, P, D, noise):
+    """Unit features whose angle follows slip over half a circle: a row's logits span up to 2/t.
+
+    Slips are multiples of 1/64 (exact in float32, so ties stay ties), several repeated.
+    """
+    s = np.sort(rng.integers(0, 65, size=P)) / 64
+    f = np.zeros((P, D))
+    f[:, 0], f[:, 1] = np.cos(np.pi * s), np.sin(np.pi * s)
+    f += noise * rng.normal(size=(P, D))
+    return f / np.linalg.norm(f, axis=1, keepdims=True), s
+
+
+def rocks(rng, M, D, noise):
+    """Unit negatives around -y, away from every half-circle feature (as training pushes them):
+    they dominate no denominator, so underflow in the track terms stays visible."""
+    n = noise * rng.normal(size=(M, D))
+    n[:, 1] -= 1
+    return n / np.linalg.norm(n, axis=1, keepdims=True)
+
+
+# temperature traced: one compile per padded shape, not per temperature
+_rank32_vg = jax.jit(jax.value_and_grad(
+    lambda f, s, n, t, fm, nm: losses.rank_loss(f, s, n, temperature=t, f_mask_P=fm,
+                                                n_mask_M=nm), argnums=(0, 2)))
+
+
+def check_rank32(rng, f, s, n, t, want, P_to=67, M_to=18):
+    """float32 rank_loss on f, s, n padded with garbage rows to (P_to, M_to) against
+    want = (value, gf, gn). One padded shape for the small cases: one compile."""
+    fp, fm, pf = pad(rng, f, P_to - len(f))
+    sp = np.concatenate([s, np.full(P_to - len(f), np.nan)])[pf]
+    np_, nm, pn = pad(rng, n, M_to - len(n))
+    with jax.enable_x64(False):
+        v, (gf, gn) = _rank32_vg(*(x.astype(np.float32) for x in (fp, sp, np_)),
+                                 np.float32(t), fm, nm)
+    gf, gn = np.asarray(gf, np.float64), np.asarray(gn, np.float64)
+    assert np.all(gf[~fm] == 0) and np.all(gn[~nm] == 0)
+    np.testing.assert_allclose(float(v), want[0], rtol=1e-4)
+    for got, ref in ((gf[np.argsort(pf)][:len(f)], want[1]), (gn[np.argsort(pn)][:len(n)],
+                                                                 want[2])):
+        if ref.size:  # relative to the largest component: many are legitimately ~0
+            assert np.max(np.abs(got - ref)) <= 1e-3 * np.max(np.abs(ref))
+
+
+@pytest.mark.parametrize("t", [0.02, 0.015, 0.01])
+def test_rank_float32_half_circle_without_negatives(t):
+    """Logits spanning > 87 used to underflow in float32: 0.96 for 0.65 at t = 0.02."""
+    P = 64
+    s = np.arange(P) / P
+    f = np.stack([np.cos(np.pi * s), np.sin(np.pi * s)], axis=1).astype(np.float32)
+    f64 = f.astype(np.float64)
+    n = np.zeros((0, 2))
+    want = ref_rank_np(f64, s, n, t)
+    np.testing.assert_allclose(want[0], ref_rank(f64, s, n, t), rtol=1e-12)
+    check_rank32(np.random.default_rng(21), f64, s, n, t, want)
+
+
+@pytest.mark.parametrize("M", [0, 16])
+@pytest.mark.parametrize("P", [2, 64])
+def test_rank_float32_matches_float64_at_any_temperature(P, M):
+    rng = np.random.default_rng(P + M)
+    f, s = half_circle(rng, P, 8, noise=0.3)
+    f = f.astype(np.float32).astype(np.float64)  # the reference sees float32's inputs
+    n = rocks(rng, M, 8, noise=0.3).astype(np.float32).astype(np.float64)
+    for t in (0.01, 0.02, 0.1):
+        check_rank32(rng, f, s, n, t, ref_rank_np(f, s, n, t))
+
+
+def test_rank_float32_matches_float64_at_p1024():
+    """One temperature and M only: the reference takes seconds here."""
+    rng = np.random.default_rng(1024)
+    f, s = half_circle(rng, 1024, 8, noise=0.3)  # 1024 rows on 65 slip values: many ties
+    f = f.astype(np.float32).astype(np.float64)
+    n = np.zeros((0, 8))
+    check_rank32(rng, f, s, n, 0.01, ref_rank_np(f, s, n, 0.01), P_to=1029)
+
+
+def test_rank_float32_low_temperature_under_vmap():
+    """The extra passes run as a while_loop: under vmap (the train step) each example still
+    gets its own; here one example needs several, the other none."""
+    rng = np.random.default_rng(22)
+    f0, s0 = half_circle(rng, 16, 4, noise=0.1)
+    f1, s1 = half_circle(rng, 16, 4, noise=0.1)
+    f = np.stack([f0, f1]).astype(np.float32)
+    s, n = np.stack([s0, s1]), np.zeros((2, 0, 4), np.float32)
+    t_B = np.array([0.01, 0.5], np.float32)
+    with jax.enable_x64(False):
+        got, gf = jax.jit(jax.vmap(jax.value_and_grad(
+            lambda f, s, n, t: losses.rank_loss(f, s, n, temperature=t))))(f, s, n, t_B)
+    for b in range(2):
+        want = ref_rank_np(f[b].astype(np.float64), s[b], np.zeros((0, 4)), float(t_B[b]))
+        np.testing.assert_allclose(got[b], want[0], rtol=1e-4)
+        assert np.max(np.abs(gf[b] - want[1])) <= 1e-3 * np.max(np.abs(want[1]))
+
+
 def test_rows_searchsorted_matches_numpy():
     rng = np.random.default_rng(13)
     keys = np.sort(rng.integers(0, 5, size=(6, 11)).astype(float), axis=1)

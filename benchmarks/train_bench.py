@@ -1,6 +1,7 @@
 """Train-step time, FLOPs and achieved FLOP/s against this machine's measured matmul peak.
 
     python benchmarks/train_bench.py [--shapes default paper] [--batch N] [--dtype float32|bfloat16]
+    python benchmarks/train_bench.py --loop [--shapes default] [--loop-steps 100] [--loop-repeat 3]
 
 For each shape set, one stage-1 train step (decoder + proprio encoder, all three losses, AdamW,
 over every local device) is compiled once; FLOPs per step come from XLA's own cost analysis of
@@ -11,7 +12,14 @@ in the same run (best of --repeat), so the ratio compares like with like on one 
   paper    the paper's: DINOv2 ViT-L/14 tokens 37 x 37 x 1024, the ~5.7M-parameter default
            decoder (width 320, depth 4), the pipeline's default row maxima (P = 2048 track
            pixels, 1024 mask pixels, 256 negatives, 8 segments).
+  smoke    CI's: experiments/smoke.py's 32-wide decoder on the ci world's 8 x 11 x 48 tokens.
 Random batches (jtrav/fake_data.py); nothing is read from disk.
+
+--loop times the training loop's host side instead, in steps/s over --loop-steps steps, each
+step putting a host batch on the devices as `jtrav.train.run_stage` does: `per-step` reads every
+step's metrics one step late (so at most one step is queued: the loop before the log window),
+`window` is run_stage's loop (ts.make_logged_step, the window read and checked every
+config.log_every steps). The two alternate --loop-repeat times; medians and their ratio.
 """
 
 from __future__ import annotations
@@ -44,7 +52,11 @@ def shape_sets(paper_batch):
     paper = dict(model=paper_model, grid=(37, 37), dim=1024, psd=297, image_hw=(960, 1280),
                  sizes=dict(P=2048, S=8, M=256, Q=1024, R=1024),
                  batch=paper_batch or (2 if jax.default_backend() == "cpu" else 32))
-    return {"default": default, "paper": paper}, cfg
+    smoke_cfg = load_config(os.path.join(ROOT, "experiments", "smoke.py"))
+    ss = smoke_cfg.data.max_sizes
+    smoke = dict(model=smoke_cfg.model.to_dict(), grid=(8, 11), dim=48, psd=297, image_hw=(112, 154),
+                 sizes=dict(P=ss.track, S=ss.seg, M=ss.neg, Q=ss.mask, R=ss.dense), batch=smoke_cfg.data.batch_size)
+    return {"default": default, "paper": paper, "smoke": smoke}, cfg
 
 
 def matmul_peak(dtype, n, repeat):
@@ -61,7 +73,8 @@ def matmul_peak(dtype, n, repeat):
     return 2.0 * n ** 3 / best, best
 
 
-def bench(name, s, cfg, *, dtype, steps, warmup):
+def _setup(s, cfg, *, dtype, n_batches=1):
+    """(graphdef, pure params, mesh, host batches, loss_fn, tx, sched) for one shape set."""
     import ml_collections
 
     mcfg = ml_collections.ConfigDict(dict(s["model"], dtype=dtype))
@@ -70,13 +83,74 @@ def bench(name, s, cfg, *, dtype, steps, warmup):
     n_dev = mesh.devices.size
     B = s["batch"] - s["batch"] % n_dev or n_dev
     feats_dtype = np.float16 if dtype == "float32" else jnp.bfloat16
-    batch = fake_batch(np.random.default_rng(0), batch_size=B, grid=s["grid"], dim=s["dim"], psd_dim=s["psd"],
+    batches = []
+    for i in range(n_batches):
+        b = fake_batch(np.random.default_rng(i), batch_size=B, grid=s["grid"], dim=s["dim"], psd_dim=s["psd"],
                        image_hw=s["image_hw"], feats_dtype=feats_dtype, **s["sizes"])
-    batch["example_mask"][:] = True
+        b["example_mask"][:] = True
+        batches.append(b)
     s1 = cfg.stage1
-    loss_fn = functools.partial(ts.stage1_loss, temperature=s1.temperature, mm_logit_scale=s1.mm_logit_scale, w_mask=s1.w_mask,
-                                lambda_mm=s1.lambda_mm)
+    loss_fn = functools.partial(ts.stage1_loss, temperature=s1.temperature, mm_logit_scale=s1.mm_logit_scale,
+                                w_mask=s1.w_mask, lambda_mm=s1.lambda_mm)
     tx, sched = ts.make_optimizer(s1, steps=1000)
+    return graphdef, pure, mesh, batches, loss_fn, tx, sched
+
+
+def bench_loop(name, s, cfg, *, dtype, steps, repeat):
+    """steps/s of the per-step-fetch loop and of run_stage's log-window loop, alternated."""
+    from jtrav.train import check_window
+
+    graphdef, pure, mesh, batches, loss_fn, tx, sched = _setup(s, cfg, dtype=dtype, n_batches=4)
+    state = ts.init_state_on(mesh, tx, {k: pure[k] for k in ("decoder", "proprio")}, {"head": pure["head"]})
+    rng = jax.random.key(0)
+    step = ts.make_train_step(graphdef, loss_fn, tx, sched, mesh)
+    logged, new_window = ts.make_logged_step(step, mesh, state, ts.shard_batch(batches[0], mesh), rng)
+    log_every = int(cfg.log_every)
+
+    def per_step(state, n):
+        pending = None
+        for i in range(n):
+            state, metrics = step(state, ts.shard_batch(batches[i % len(batches)], mesh), rng)
+            if pending is not None:
+                m = {k: float(v) for k, v in jax.device_get(pending).items()}
+                assert all(np.isfinite(v) for v in m.values()), m
+            pending = metrics
+        jax.device_get(pending)
+        return state
+
+    def window(state, n):
+        win = new_window()
+        for i in range(n):
+            state, win = logged(state, win, ts.shard_batch(batches[i % len(batches)], mesh), rng)
+            if (i + 1) % log_every == 0 or i + 1 == n:
+                check_window(name, jax.device_get(win))
+                win = new_window()
+        return state
+
+    loops = {"per-step": per_step, "window": window}
+    for fn in loops.values():  # compile and warm up
+        state = fn(state, 2)
+    rates, cpu = {k: [] for k in loops}, {k: [] for k in loops}
+    for _ in range(repeat):
+        for k, fn in loops.items():
+            t, c = time.perf_counter(), time.process_time()
+            state = fn(state, steps)
+            jax.block_until_ready(state)
+            rates[k].append(steps / (time.perf_counter() - t))
+            cpu[k].append((time.process_time() - c) / steps)
+    med = {k: float(np.median(v)) for k, v in rates.items()}
+    # CPU seconds per step of this process (host and XLA:CPU threads): on a shared CPU it moves
+    # less with other processes' load than wall time does
+    cpu_med = {k: float(np.median(v)) for k, v in cpu.items()}
+    return dict(name=name, batch=batches[0]["feats"].shape[0], log_every=log_every, steps=steps, rates=rates,
+                per_step=med["per-step"], window=med["window"], ratio=med["window"] / med["per-step"],
+                cpu_per_step=cpu_med["per-step"], cpu_window=cpu_med["window"])
+
+
+def bench(name, s, cfg, *, dtype, steps, warmup):
+    graphdef, pure, mesh, (batch,), loss_fn, tx, sched = _setup(s, cfg, dtype=dtype)
+    n_dev = mesh.devices.size
+    B = batch["feats"].shape[0]
     state = ts.init_state_on(mesh, tx, {k: pure[k] for k in ("decoder", "proprio")}, {"head": pure["head"]})
     batch = ts.shard_batch(batch, mesh)
     rng = jax.random.key(0)
@@ -107,7 +181,7 @@ def bench(name, s, cfg, *, dtype, steps, warmup):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
-    ap.add_argument("--shapes", nargs="+", default=["default", "paper"], choices=["default", "paper"])
+    ap.add_argument("--shapes", nargs="+", default=["default", "paper"], choices=["default", "paper", "smoke"])
     ap.add_argument("--batch", type=int, default=None,
                     help="global batch of the paper shapes (default 32 on accelerators, 2 on CPU); "
                          "the default shapes use experiments/default.py's batch")
@@ -117,9 +191,26 @@ def main(argv=None):
     ap.add_argument("--warmup", type=int, default=2)
     ap.add_argument("--matmul", type=int, default=None, help="peak matmul size n (default 8192 GPU, 2048 CPU)")
     ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument("--loop", action="store_true",
+                    help="time the loop (per-step metric reads vs the log window) instead of the step")
+    ap.add_argument("--loop-steps", type=int, default=100, help="steps per timed loop")
+    ap.add_argument("--loop-repeat", type=int, default=3, help="alternations of the two loops (median)")
     args = ap.parse_args(argv)
     backend = jax.default_backend()
     dtype = args.dtype or ("float32" if backend == "cpu" else "bfloat16")
+    if args.loop:
+        print(f"backend {backend}: {jax.device_count()} x {jax.devices()[0].device_kind}, compute dtype {dtype}")
+        sets, cfg = shape_sets(args.batch)
+        print(f"{'shapes':8s} {'batch':>5s} {'log_every':>9s} {'steps':>5s} {'per-step steps/s':>16s} "
+              f"{'window steps/s':>14s} {'ratio':>6s} {'CPU ms/step':>15s}   runs (per-step | window)")
+        for name in args.shapes:
+            r = bench_loop(name, sets[name], cfg, dtype=dtype, steps=args.loop_steps, repeat=args.loop_repeat)
+            runs = " ".join(f"{v:.2f}" for v in r["rates"]["per-step"]) + " | " + " ".join(
+                f"{v:.2f}" for v in r["rates"]["window"])
+            print(f"{r['name']:8s} {r['batch']:5d} {r['log_every']:9d} {r['steps']:5d} {r['per_step']:16.2f} "
+                  f"{r['window']:14.2f} {r['ratio']:6.3f} {r['cpu_per_step'] * 1e3:7.1f}|{r['cpu_window'] * 1e3:7.1f}"
+                  f"   {runs}", flush=True)
+        return 0
     n = args.matmul or (2048 if backend == "cpu" else 8192)
     print(f"backend {backend}: {jax.device_count()} x {jax.devices()[0].device_kind}, compute dtype {dtype}")
     peak_dev, t_mm = matmul_peak(jnp.dtype(dtype), n, args.repeat)

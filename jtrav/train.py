@@ -4,9 +4,9 @@
 `workdir/checkpoints/stageN` (model and optimiser state, step, data-iterator position, config),
 logs every `config.log_every` steps to TensorBoard and `metrics.jsonl`, and writes `run.json`
 (encoder, data dir, the training split's 90th-percentile track slip, parameter counts) that
-`evaluate` needs. A non-finite metric stops the run and names the first bad step and the term: metrics are
-summed on the device and read every `log_every` steps, each read checking every step since the
-previous one, and no checkpoint is written before such a check covered it.
+`evaluate` needs. Metrics are summed on the device and read every `log_every` steps, each read
+checking every step since the previous one: a non-finite metric stops the run naming the first
+bad step and the term, and no checkpoint is written before such a check covered it.
 """
 
 import functools

@@ -97,7 +97,8 @@ def linear_pose(height_fn, xy_Nx2, yaw_N, *, n_arc=5):
     drive, on the wheel's centre line); the rocker-bogie is then linearised: the bogie pivot sits
     between the middle and rear wheels, the rocker pivot between the front wheel and the bogie pivot
     (by the pivots' x), body pitch is the mean of the two rockers' angles (the differential), roll
-    the tilt between the rocker pivots (exact on a plane; on sol terrain see docs/sim.md).
+    the tilt between the rocker pivots. Exact on a plane; on sol terrain within ~0.2-0.6 deg of
+    `rover.solve_pose` at the median (a few degrees among rocks; docs/sim.md).
     """
     n = len(yaw_N)
     w = rover.WHEELS_6x3

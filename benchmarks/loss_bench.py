@@ -1,6 +1,7 @@
 """Time and memory of jtrav.losses.rank_loss (value + grad, jitted) beside O(P^3) formulations.
 
     python benchmarks/loss_bench.py [--sizes 256 512 1024 2048 4096] [--dim 64] [--negatives 64]
+                                    [--temperature 0.1] [--layout random|half-circle]
 
 Measured in one run, for each P, of one jitted `jax.value_and_grad` call w.r.t. features and
 negatives (median of --repeat calls after a warm-up; compile time excluded):
@@ -17,6 +18,11 @@ Either cubic one is skipped where the time predicted from its previous size (x (
 exceeds --max-seconds.
 Memory is XLA's compiled estimate (`.lower().compile().memory_analysis()`: temporaries +
 arguments + outputs). Every baseline's value and gradient are checked against rank_loss.
+Features are random unit vectors (--layout random: a row's logits spread ~1/t at D = 64) or
+unit vectors whose angle follows slip over half a circle, plus noise (--layout half-circle:
+they spread up to 2/t, near the most passes rank_loss takes). The baselines sum in
+linear space after one shift per row, as rank_loss's first pass does, with no further pass: where
+a spread passes ~80 (float32) they underflow, and rel.diff then measures their error.
 """
 
 from __future__ import annotations
@@ -119,6 +125,8 @@ def main(argv=None):
     ap.add_argument("--dim", type=int, default=64, help="feature width D")
     ap.add_argument("--negatives", type=int, default=64, help="rock negatives M")
     ap.add_argument("--temperature", type=float, default=0.1)
+    ap.add_argument("--layout", choices=("random", "half-circle"), default="random",
+                    help="features: random unit vectors, or on a half circle by slip")
     ap.add_argument("--repeat", type=int, default=3, help="timed calls per entry (median)")
     ap.add_argument("--max-gb", type=float, default=4.0,
                     help="skip the all-at-once cubic baseline above this compiled memory")
@@ -131,7 +139,8 @@ def main(argv=None):
 
     print(f"jax {jax.__version__} on {jax.devices()[0].device_kind} "
           f"({os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}); D={args.dim}, "
-          f"M={args.negatives}, t={args.temperature}; value+grad, median of {args.repeat}",
+          f"M={args.negatives}, t={args.temperature}, {args.layout} features; value+grad, "
+          f"median of {args.repeat}",
           flush=True)
     rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # JAX's backend is up
     t = args.temperature
@@ -145,11 +154,15 @@ def main(argv=None):
     rows, prev = [], {}  # prev[name] = (P, seconds) of its last run, to predict the next
     for P in args.sizes:
         rng = np.random.default_rng(P)
-        f = rng.normal(size=(P, args.dim)).astype(np.float32)
-        f /= np.linalg.norm(f, axis=1, keepdims=True)
+        s = np.round(rng.uniform(size=P), 2).astype(np.float32)  # ~100 slip values: many ties
+        f = rng.normal(size=(P, args.dim))
+        if args.layout == "half-circle":
+            f = 0.03 * f
+            f[:, 0] += np.cos(np.pi * s)
+            f[:, 1] += np.sin(np.pi * s)
+        f = (f / np.linalg.norm(f, axis=1, keepdims=True)).astype(np.float32)
         n = rng.normal(size=(args.negatives, args.dim)).astype(np.float32)
         n /= np.linalg.norm(n, axis=1, keepdims=True)
-        s = np.round(rng.uniform(size=P), 2).astype(np.float32)  # ~100 slip values: many ties
         fsn = tuple(jnp.asarray(x) for x in (f, s, n))
         ref = None
         res = dict.fromkeys(METHODS, "not run")

@@ -133,8 +133,11 @@ def truth_class(truth, model, truth_HxW, uv_Nx2, pose) -> np.ndarray:
     if truth is None or truth_HxW is None or n == 0:
         return np.full(n, -1.0, np.float32)
     P = truth_points(model, truth_HxW, uv_Nx2, pose)
-    c = truth.class_at(P[:, 0], P[:, 1])
-    return np.where(np.isfinite(c), c, -1.0).astype(np.float32)
+    out = np.full(n, -1.0, np.float32)
+    ok = np.all(np.isfinite(P), axis=1)
+    c = truth.class_at(P[ok, 0], P[ok, 1])  # NaN off the grid
+    out[ok] = np.where(np.isfinite(c), c, -1.0)
+    return out
 
 
 def image_stats(image, bits: int) -> tuple[np.ndarray, np.ndarray]:
@@ -167,6 +170,8 @@ def dense_truth(truth, model, range_HxW, pose, *, n: int, rng) -> tuple[np.ndarr
     pick = _subsample(len(xs), n, rng)
     uv = np.stack([xs[pick], ys[pick]], axis=1).astype(np.float64)
     site = truth_points(model, range_HxW, uv, pose)
+    fin = np.all(np.isfinite(site), axis=1)
+    uv, site = uv[fin], site[fin]
     toward = _vehicle_slip_toward()
     if toward is not None:
         slip = toward(truth, site[:, :2], np.asarray(pose.position, np.float64)[:2])

@@ -6,8 +6,8 @@ Rule (constants below; docs/examples.md repeats them), in the spirit of ENav's h
    pixels with invalid range (non-finite, <= 0) or beyond `MAX_RANGE_M` (6 m) are ignored. Stereo
    range error grows as range squared (dZ = Z^2 dd / (f B)); beyond ~6 m at the default world's
    320 x 240 pair it exceeds the 0.15 m height test and the "rocks" are mostly noise: on 2 default
-   sols (every third frame) 90% of the negative pixels lay on true rocks within 6 m, 26% within 8 m,
-   9% within 15 m (docs/labels.md). 6 m is also ENav's candidate-path horizon, the tracks' length.
+   sols (every third frame) 92% of the negative pixels lay on true rocks within 6 m, 31% within 8 m,
+   10% within 15 m (docs/labels.md). 6 m is also ENav's candidate-path horizon, the tracks' length.
    Large images are evaluated on every `stride`-th pixel (stride chosen so about `TARGET_POINTS`
    remain), enough for the few hundred negatives an image keeps.
 2. Grid the points in rover x, y into `CELL_M` (1 m) cells. For each cell, fit the ground plane

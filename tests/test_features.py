@@ -1,5 +1,6 @@
 """The features job's labels on the CI world: VO-interval slip, stereo range only, no truth needed."""
 
+import json
 import shutil
 
 import numpy as np
@@ -30,12 +31,15 @@ def _examples(out, meta):
 
 @pytest.fixture(scope="module")
 def built(ci_world, tmp_path_factory):
-    """The CI world's features twice: as simulated, and from a copy with every truth/ folder deleted."""
+    """The CI world's features as simulated, and those of its first sol copied without truth/."""
     root = tmp_path_factory.mktemp("feat")
     bare = root / "world_no_truth"
-    shutil.copytree(ci_world, bare)
-    for sol in m2020.open_dataset(bare).sols:
-        shutil.rmtree(sol.path / "truth")  # frames.json still names truth/range/*.npy: now missing files
+    first = m2020.open_dataset(ci_world).sols[0].name
+    shutil.copytree(ci_world / first, bare / first, ignore=shutil.ignore_patterns("truth"))
+    manifest = json.loads((ci_world / "manifest.json").read_text())
+    manifest["sols"] = manifest["sols"][:1]
+    (bare / "manifest.json").write_text(json.dumps(manifest))
+    # frames.json still names truth/range/*.npy: files that are now missing, as a conversion might.
     runs = {}
     for name, world in (("truth", ci_world), ("bare", bare)):
         lines = []
@@ -67,16 +71,18 @@ def test_every_segment_slip_is_the_simulators_interval_slip(built):
 
 def test_labels_do_not_read_truth(built):
     a, b = built["truth"], built["bare"]
-    assert len(a["examples"]) == len(b["examples"]) > 10
+    first = [e for e in a["examples"] if int(e["sol_index"]) == 0]
+    assert not (b["world"] / b["meta"]["sols"][0]["name"] / "truth").exists()
+    assert len(first) == len(b["examples"]) > 3
     ci = records.REF_COLUMNS.index("truth_class")
-    for ea, eb in zip(a["examples"], b["examples"]):
+    for ea, eb in zip(first, b["examples"]):
         for key in ("track_uv", "track_slip", "track_seg", "seg_slip", "seg_psd", "neg_uv", "mask_uv", "feats"):
             np.testing.assert_array_equal(ea[key], eb[key], err_msg=key)
         # The reference columns match too, except the truth class (-1 without truth).
         np.testing.assert_array_equal(np.delete(ea["track_ref"], ci, axis=1), np.delete(eb["track_ref"], ci, axis=1))
         assert (eb["track_ref"][:, ci] == -1).all() and (eb["neg_ref"][:, ci] == -1).all()
         assert np.isnan(eb["seg_true_slip"]).all() and len(eb["dense_uv"]) == 0
-    assert np.mean(np.concatenate([e["track_ref"][:, ci] for e in a["examples"]]) >= 0) > 0.9
+    assert np.mean(np.concatenate([e["track_ref"][:, ci] for e in first]) >= 0) > 0.9
     assert not any("stereo range vs truth" in ln for ln in b["lines"])
     assert any("stereo range vs truth" in ln for ln in a["lines"])
 

@@ -185,15 +185,20 @@ def _class_rows(pix, rows):
     return None if pix["ref"] is None else pix["ref"][rows, 3]
 
 
-def _intervals(pix, rows, score_N):
-    """(mean score, slip, sol) per interval view (sol, frame, segment) of the driven `rows`."""
-    key = np.stack([pix["sol"][rows], pix["frame"][rows], pix["seg"][rows]], 1)
-    _, inv = np.unique(key, axis=0, return_inverse=True)
-    inv = np.asarray(inv).ravel()
-    n = np.bincount(inv)
-    mean = np.bincount(inv, weights=score_N) / n
-    first = np.zeros(len(n), np.int64)
-    first[inv[::-1]] = np.arange(len(inv))[::-1]
+def _interval_index(pix, rows):
+    """(interval of each driven row, first row of each interval) for views (sol, frame, segment)."""
+    key = np.stack([pix["sol"][rows], pix["frame"][rows], pix["seg"][rows]], 1).astype(np.int64)
+    span = key.max(0) - key.min(0) + 1 if len(key) else np.ones(3, np.int64)
+    flat = ((key[:, 0] - key[:, 0].min()) * span[1] + key[:, 1] - key[:, 1].min()) * span[2] + key[:, 2] - key[:, 2].min() \
+        if len(key) else np.zeros(0, np.int64)
+    _, first, inv = np.unique(flat, return_index=True, return_inverse=True)
+    return np.asarray(inv).ravel(), first
+
+
+def _intervals(pix, rows, score_N, index):
+    """(mean score, slip, sol) per interval view of the driven `rows` (`index` from _interval_index)."""
+    inv, first = index
+    mean = np.bincount(inv, weights=score_N) / np.bincount(inv)
     return mean, pix["slip"][rows][first], pix["sol"][rows][first]
 
 
@@ -227,7 +232,7 @@ def evaluation_tables(test, calib, *, slip_threshold, threshold, ecfg=None, clas
     t_sets = label_sets(tp, slip_threshold=slip_threshold, rock_band_m=band)
     c_sets = label_sets(cp, slip_threshold=slip_threshold, rock_band_m=band) if cp is not None else {}
 
-    rows, results, unavailable = [], {}, dict(missing)
+    rows, results, unavailable, index = [], {}, dict(missing), None
     for set_name in SETS:
         spec = t_sets[set_name]
         if isinstance(spec, str):
@@ -269,7 +274,9 @@ def evaluation_tables(test, calib, *, slip_threshold, threshold, ecfg=None, clas
                 rank_score = tp["q"][sel, 1] if name == "model" else sign * s
                 pair = jm.RankedPair(rank_score, tp["slip"][sel])
                 sp_boot = boot.spearman(pair, tp["sol"][sel])
-                imean, islip, isol = _intervals(tp, sel, rank_score)
+                if index is None:
+                    index = _interval_index(tp, sel)
+                imean, islip, isol = _intervals(tp, sel, rank_score, index)
                 ipair = jm.RankedPair(imean, islip)
                 ip_boot = boot.spearman(ipair, isol)
                 results[(set_name, name, "spearman")] = np.stack([sp_boot, ip_boot], 1)

@@ -22,7 +22,8 @@ Features are random unit vectors (--layout random: a row's logits spread ~1/t at
 unit vectors whose angle follows slip over half a circle, plus noise (--layout half-circle:
 they spread up to 2/t, near the most passes rank_loss takes). The baselines sum in
 linear space after one shift per row, as rank_loss's first pass does, with no further pass: where
-a spread passes ~80 (float32) they underflow, and rel.diff then measures their error.
+a spread passes ~87 (float32) they drop the terms that underflow, which shows in rel.diff (as
+their error) unless larger terms, such as the negatives', dominate those denominators.
 """
 
 from __future__ import annotations

@@ -116,7 +116,14 @@ def _parse_value(text: str, current):
     return value
 
 
+# Keys renamed because their old name misled: the old name gets the new one and the reason.
+RENAMED = {"stage1.gamma": ("stage1.mm_logit_scale", "it multiplies the multimodal logits, = 1 / temperature")}
+
+
 def _unknown(key: str, name: str, node) -> ConfigKeyError:
+    if key in RENAMED:
+        new, why = RENAMED[key]
+        return ConfigKeyError(f"--config.{key}: renamed to --config.{new} ({why})")
     fields = sorted(node)
     close = difflib.get_close_matches(name, fields, n=1)
     hint = f"did you mean {close[0]!r}?" if close else f"its fields: {', '.join(fields)}"

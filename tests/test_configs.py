@@ -89,6 +89,11 @@ def test_unknown_keys():
         apply_overrides(_config(), ["--config.seed.x=1"])
 
 
+def test_a_renamed_key_names_its_new_name():
+    with pytest.raises(KeyError, match=r"--config.stage1.gamma: renamed to --config.stage1.mm_logit_scale"):
+        apply_overrides(_config(), ["--config.stage1.gamma=10"])
+
+
 def test_malformed_arguments():
     with pytest.raises(ConfigError, match="unrecognised argument '--steps=3'"):
         apply_overrides(_config(), ["--steps=3"])

@@ -17,13 +17,16 @@ WHEEL_HAZARD_M = 0.15     # rocks protruding this much are never driven over (ap
 # Route policies: what the operators ask of a sol's drive (docs/sim.md, with the drives they are
 # modelled on). `cost`: class -> (lo, hi) planner cost per metre drawn per sol, overriding the
 # class record's; `bias`: class -> log-odds added to the region's (where the drive goes); `climb`:
-# the goal lies up the regional slope.
+# the goal lies up the regional slope, climbed at a pitch drawn from `climb_pitch_deg` (obliquely
+# where the slope is steeper: below sand's sharp slip transition at ~17 deg, Heverly et al. 2013);
+# `across_crests`: the ripple crests lie across the drive (+-30 deg), the field is in the way;
+# `ripple_height_m`: the bedforms crossed are Hidden Valley-sized (~0.2 m, Arvidson et al. 2017).
 ROUTES = {
     "avoid_sand": dict(cost=dict(sand=(1.2, 2.0)), bias={}, climb=False),
     "direct": dict(cost=dict(sand=(0.0, 1.2)), bias={}, climb=False),
     "cross_ripples": dict(cost=dict(sand=(0.0, 0.3), ripples=(0.1, 0.3), dune=(0.5, 1.0)), bias=dict(ripples=1.2, dune=0.5),
-                          climb=False),
-    "climb_sandy_slope": dict(cost=dict(sand=(0.0, 0.3)), bias=dict(sand=0.8), climb=True),
+                          climb=False, across_crests=True, ripple_height_m=(0.08, 0.20)),
+    "climb_sandy_slope": dict(cost=dict(sand=(0.0, 0.3)), bias=dict(sand=0.8), climb=True, climb_pitch_deg=(8.0, 14.0)),
 }
 
 

@@ -37,9 +37,9 @@ REGIONS = {
 # how often operators take each kind of drive there. Slopes are climbed where there are slopes.
 ROUTE_PROBABILITIES = {
     "crater_floor": dict(avoid_sand=0.35, direct=0.35, cross_ripples=0.3),
-    "ripple_field": dict(avoid_sand=0.3, direct=0.2, cross_ripples=0.5),
-    "delta_front": dict(avoid_sand=0.3, direct=0.3, cross_ripples=0.1, climb_sandy_slope=0.3),
-    "rim_slopes": dict(avoid_sand=0.25, direct=0.2, climb_sandy_slope=0.55),
+    "ripple_field": dict(avoid_sand=0.25, direct=0.15, cross_ripples=0.6),
+    "delta_front": dict(avoid_sand=0.3, direct=0.3, cross_ripples=0.2, climb_sandy_slope=0.2),
+    "rim_slopes": dict(avoid_sand=0.2, direct=0.2, climb_sandy_slope=0.6),
 }
 
 

@@ -20,8 +20,13 @@ def _to_site(px, py, yaw, lx, ly):
     return px[..., None] + c * lx - s * ly, py[..., None] + s * lx + c * ly
 
 
-def hazard_contacts(terrain, ph, *, belly_limit_m):
-    """Counts of path samples where a wheel footprint touches a wheel-hazard rock, or the belly covers a tall one."""
+def hazard_contacts(terrain, ph, *, belly_limit_m, n_driven=None):
+    """Counts of path samples where a wheel footprint touches a wheel-hazard rock, or the belly covers a tall one.
+
+    Only the first `n_driven` samples count: a drive that fault protection stopped never drove the rest.
+    """
+    if n_driven is not None:
+        ph = {k: ph[k][:n_driven] for k in ("yaw", "p_true")}
     prot = terrain.rocks["protrusion"]
     rid = terrain.rock_id
     haz_ids = np.flatnonzero(prot >= planner.WHEEL_HAZARD_M)
@@ -45,7 +50,9 @@ def hazard_contacts(terrain, ph, *, belly_limit_m):
 
 def sol_stats(terrain, ph, segs, tel, path, cfg, region):
     """Numbers a reviewer checks against Mars experience; JSON-ready."""
-    wheel_hits, belly_hits, small, clearance = hazard_contacts(terrain, ph, belly_limit_m=cfg.rocks.belly_limit_m)
+    n_driven = segs[-1]["b"] + 1 if segs else None
+    wheel_hits, belly_hits, small, clearance = hazard_contacts(terrain, ph, belly_limit_m=cfg.rocks.belly_limit_m,
+                                                               n_driven=n_driven)
     seg_cls = []
     for sg in segs:
         c = ph["classes"][sg["a"]:sg["b"]].ravel()

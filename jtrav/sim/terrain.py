@@ -118,13 +118,18 @@ def _weight_of(w_c, names, recipe):
     return w_c[rows].sum(0) if rows else np.zeros(w_c.shape[1:], np.float32)
 
 
-def make_terrain(rng, cfg, region, bounds, *, clear_xy=(0.0, 0.0), clear_r=2.5, bias_shift=None, uphill_azimuth=None):
+def make_terrain(rng, cfg, region, bounds, *, clear_xy=(0.0, 0.0), clear_r=2.5, bias_shift=None, uphill_azimuth=None,
+                 climb_pitch_deg=None, crest_normal=None, ripple_height_m=None):
     """Generate the terrain of one sol over bounds = (x_min, x_max, y_min, y_max) in SITE metres.
 
     No rock lies within `clear_r` of `clear_xy`: the rover starts there (where the last drive ended).
     The sol's route policy (planner.ROUTES) may add `bias_shift` (class -> log-odds) to the region's
     biases (the place the operators chose to drive) and fix the azimuth of the regional tilt
-    (`uphill_azimuth`, rad: the ground rises that way).
+    (`uphill_azimuth`, rad: the drive's heading climbs it). With `climb_pitch_deg`, a tilt steeper
+    than that is climbed obliquely: the uphill azimuth turns away from the heading (either side) by
+    arccos(tan(pitch) / tan(tilt)), so the heading climbs at that pitch. `crest_normal` (rad) sets
+    the direction across the ripple crests (a ripple field lying across the drive), `ripple_height_m`
+    (lo, hi) the range of their heights instead of the region's.
     """
     reg = REGIONS[region]
     cell = float(cfg.grid.cell_m)
@@ -140,7 +145,10 @@ def make_terrain(rng, cfg, region, bounds, *, clear_xy=(0.0, 0.0), clear_r=2.5, 
     tilt = np.deg2rad(rng.uniform(*reg["tilt_deg"]))
     tilt_az = rng.uniform(0, 2 * np.pi)
     if uphill_azimuth is not None:
-        tilt_az = float(uphill_azimuth)
+        off = 0.0
+        if climb_pitch_deg is not None and np.tan(tilt) > np.tan(np.deg2rad(climb_pitch_deg)):
+            off = np.arccos(np.tan(np.deg2rad(climb_pitch_deg)) / np.tan(tilt)) * rng.choice([-1.0, 1.0])
+        tilt_az = float(uphill_azimuth + off)
     relief_c = reg["relief_m"] * power_law_field(rng, cshape, cfg.grid.coarse_m, lo_m=5.0, hi_m=40.0, beta=3.5)
     relief = upsample(relief_c, shape)
     large = (np.tan(tilt) * (np.cos(tilt_az) * gx + np.sin(tilt_az) * gy)).astype(np.float32) + relief
@@ -180,8 +188,10 @@ def make_terrain(rng, cfg, region, bounds, *, clear_xy=(0.0, 0.0), clear_r=2.5, 
     pebbles = smooth(peb, sig) * (2 * np.pi * sig * sig)
     del peb
     wind = rng.uniform(0, np.pi)
+    if crest_normal is not None:
+        wind = float(crest_normal)
     lam = rng.uniform(*reg["ripple_wavelength_m"])
-    r_height = min(rng.uniform(*reg["ripple_height_m"]), lam / 8.0)
+    r_height = min(rng.uniform(*(ripple_height_m or reg["ripple_height_m"])), lam / 8.0)
     lee = rng.uniform(0.3, 0.4)
     phase = (np.cos(wind) * gx + np.sin(wind) * gy) / lam + 0.5 * upsample(coarse(2.5), shape)
     profile = _ripple_profile(phase, lee) - 0.5

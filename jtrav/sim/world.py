@@ -43,9 +43,12 @@ def plan_and_drive(rng, cfg, region, *, tries=4):
         length = rng.uniform(*cfg.sol_length_m)
         jitter = np.deg2rad(cfg.grid.heading_jitter_deg)
         heading = rng.integers(0, 4) * np.pi / 2 + rng.uniform(-jitter, jitter)
-        uphill = heading + np.deg2rad(rng.uniform(-20.0, 20.0)) if policy["climb"] else None
+        uphill = heading + np.deg2rad(rng.uniform(-10.0, 10.0)) if policy["climb"] else None
+        pitch = rng.uniform(*policy["climb_pitch_deg"]) if policy["climb"] else None
+        across = heading + np.deg2rad(rng.uniform(-30.0, 30.0)) if policy.get("across_crests") else None
         bounds = _bounds(cfg, heading, length)
-        terr = make_terrain(rng, cfg, region, bounds, bias_shift=policy["bias"], uphill_azimuth=uphill)
+        terr = make_terrain(rng, cfg, region, bounds, bias_shift=policy["bias"], uphill_azimuth=uphill,
+                            climb_pitch_deg=pitch, crest_normal=across, ripple_height_m=policy.get("ripple_height_m"))
         path = planner.plan(terr, (0.0, 0.0, heading), (length * np.cos(heading), length * np.sin(heading)), cfg, rng,
                             bounds=bounds, route=route)
         ph = drive.physics(terr, path, cfg, rng)

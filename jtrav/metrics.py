@@ -235,41 +235,48 @@ class Ranked:
         return out
 
 
-    def many(self, counts_BxG, group_N) -> np.ndarray:
+    def many(self, counts_BxG, group_N, *, max_steps: int | None = 4096) -> np.ndarray:
         """B x len(RANKED_KEYS): `stats` under weight_N = counts_BxG[b, group_N] for every b at once.
 
-        Exact, and independent of N per resample: per-sol cumulative counts at the tie groups that
-        hold a positive (AP and max-F1 change only there), a G x G matrix of (positive of sol a,
-        negative of sol b) pair wins for AUROC, and per-sol alarm counts for P / R / F1."""
+        AUROC (a G x G matrix of positive-of-sol-a over negative-of-sol-b wins, ties one half) and
+        P / R / F1 at the threshold (per-sol alarm counts) are exact. AP and max-F1 change only at
+        the tie groups that hold a positive; with more than `max_steps` of those (None: no limit),
+        consecutive ones are merged into max_steps equal-count blocks, i.e. AP's precision is read
+        at the end of each block of ~P/max_steps positives, as if their scores were tied (an AP
+        error well below the bootstrap spread; `tests/test_metrics.py` bounds it)."""
         C = np.asarray(counts_BxG, np.float64)
         B, G = C.shape
         out = np.full((B, len(RANKED_KEYS)), np.nan)
         if self.n == 0:
             return out
         g_sorted = np.asarray(group_N)[self.order]
-        pos_rows = np.flatnonzero(self.pos > 0)
         grp_of_row = np.searchsorted(self.ends, np.arange(self.n))  # tie group of each sorted row
-        kp = np.unique(grp_of_row[pos_rows])  # tie groups holding a positive
+        kp = np.unique(grp_of_row[self.pos > 0])  # tie groups holding a positive
         end_k, prev_k = self.ends[kp], np.where(kp > 0, self.ends[np.maximum(kp - 1, 0)], -1)
-        CP, CPprev, CN, CNprev = (np.zeros((kp.size, G)) for _ in range(4))
+        CP, CN, CNprev = (np.zeros((kp.size, G)) for _ in range(3))
         tot_p, tot_n, alarm_p, alarm_n = (np.zeros(G) for _ in range(4))
         for g in range(G):
             in_g = g_sorted == g
             cp, cn = np.cumsum(self.pos * in_g), np.cumsum((1 - self.pos) * in_g)
             CP[:, g], CN[:, g] = cp[end_k], cn[end_k]
-            CPprev[:, g] = np.where(prev_k >= 0, cp[np.maximum(prev_k, 0)], 0)
             CNprev[:, g] = np.where(prev_k >= 0, cn[np.maximum(prev_k, 0)], 0)
             tot_p[g], tot_n[g] = cp[-1], cn[-1]
             if self.n_alarm:
                 alarm_p[g], alarm_n[g] = cp[self.n_alarm - 1], cn[self.n_alarm - 1]
+        # no positive lies between two positive groups: the count before group k is that of the last one
+        CPprev = np.vstack([np.zeros((1, G)), CP[:-1]])
         P, N = C @ tot_p, C @ tot_n
         # AUROC: a positive in group k beats the negatives after k and ties half of those in k
         M_GxG = (CP - CPprev).T @ ((tot_n[None] - CN) + 0.5 * (CN - CNprev))
         with np.errstate(invalid="ignore", divide="ignore"):
             auc = np.einsum("bg,gh,bh->b", C, M_GxG, C) / (P * N)
         out[:, 0] = np.where((P > 0) & (N > 0), auc, np.nan)
-        CT, dP = CP + CN, CP - CPprev  # rows at or above each positive group; its positives
-        step = max(1, int(2e6 // max(kp.size, 1)))
+        if max_steps is not None and kp.size > max_steps:
+            keep = np.unique(np.linspace(0, kp.size - 1, int(max_steps)).round().astype(np.int64))
+            CP, CN = CP[keep], CN[keep]
+            CPprev = np.vstack([np.zeros((1, G)), CP[:-1]])
+        CT, dP = CP + CN, CP - CPprev  # rows at or above each step; positives gained at it
+        step = max(1, int(2e6 // max(len(CP), 1)))
         for lo in range(0, B, step):
             c = C[lo:lo + step].T  # G x b
             tp, tot = CP @ c, CT @ c
@@ -277,7 +284,7 @@ class Ranked:
             prec = np.divide(tp, tot, out=np.zeros_like(tp), where=tot > 0)
             ap = np.einsum("kb,kb->b", dP @ c, prec)
             f1 = (np.max(np.divide(2 * tp, p[None] + tot, out=np.zeros_like(tp), where=p[None] + tot > 0), axis=0)
-                  if kp.size else np.zeros(len(p)))
+                  if len(CP) else np.zeros(len(p)))
             with np.errstate(invalid="ignore", divide="ignore"):
                 out[lo:lo + step, 1] = np.where(p > 0, ap / p, np.nan)
             out[lo:lo + step, 2] = np.where(p > 0, f1, np.nan)
@@ -335,19 +342,22 @@ class RankedPair:
         B, G = C.shape
         if self.n < 2:
             return np.full(B, np.nan)
-        grp = np.asarray(group_N)
+        order = np.argsort(np.asarray(group_N), kind="stable")
+        grp = np.asarray(group_N)[order]
+        bounds = np.searchsorted(grp, np.arange(G + 1))  # rows of sol g: bounds[g]:bounds[g+1]
         A = []
         for gid in self.groups:  # x then y, as dense tie-group ranks 0..T-1
+            gid = gid[order]
             T = int(gid.max()) + 1
-            cnt_TxG = np.zeros((T, G))
-            np.add.at(cnt_TxG, (gid, grp), 1.0)
+            cnt_TxG = np.bincount(gid * G + grp, minlength=T * G).reshape(T, G).astype(np.float64)
             below_TxG = np.cumsum(cnt_TxG, axis=0) - cnt_TxG
             A.append(below_TxG[gid] + 0.5 * cnt_TxG[gid])
         Ax, Ay = A
-        n_g = np.bincount(grp, minlength=G).astype(np.float64)
-        Sx = np.stack([Ax[grp == g].sum(0) for g in range(G)])  # G x G: sol of the row, count
-        Sy = np.stack([Ay[grp == g].sum(0) for g in range(G)])
-        Q = {k: np.stack([a[grp == g].T @ b[grp == g] for g in range(G)])
+        n_g = np.diff(bounds).astype(np.float64)
+        part = lambda a, g: a[bounds[g]:bounds[g + 1]]
+        Sx = np.stack([part(Ax, g).sum(0) for g in range(G)])  # G x G: sol of the row, count
+        Sy = np.stack([part(Ay, g).sum(0) for g in range(G)])
+        Q = {k: np.stack([part(a, g).T @ part(b, g) for g in range(G)])
              for k, (a, b) in {"xy": (Ax, Ay), "xx": (Ax, Ax), "yy": (Ay, Ay)}.items()}
         W = C @ n_g
         quad = lambda M: np.einsum("bg,gh,bh->b", C, M, C)

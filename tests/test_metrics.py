@@ -235,7 +235,7 @@ def test_bootstrap_of_many_distinct_resamples_is_fast():
     t0 = time.process_time()  # CPU time: the machine is shared
     boot.ranked(r, sols)
     boot.spearman(p, sols)
-    # measured 0.9 s of CPU (one thread) for both; the O(N)-per-resample path took ~15 s
+    # measured ~0.3 s of CPU (one thread) for both; the O(N)-per-resample path took ~15 s
     assert time.process_time() - t0 < 8
 
 
@@ -256,3 +256,17 @@ def test_all_resamples_at_once_equal_one_at_a_time(seed):
     p = metrics.RankedPair(x, y)
     slow, fast = boot.run(lambda w: [p.rho(w)], sol)[:, 0], boot.spearman(p, sol)
     np.testing.assert_allclose(fast, slow, rtol=0, atol=1e-10)
+
+
+def test_merged_steps_change_ap_and_max_f1_by_little_and_auroc_not_at_all():
+    rng = np.random.default_rng(5)
+    sol = rng.integers(0, 6, 20_000)
+    score = rng.normal(size=sol.size)
+    unsafe = rng.uniform(size=sol.size) < 1 / (1 + np.exp(-2 * score))
+    boot = metrics.SolBootstrap(sol, n_boot=100, seed=0)
+    r = metrics.Ranked(score, unsafe, threshold=0.0)
+    pos = boot._positions(sol)
+    exact, merged = r.many(boot.counts_BxG, pos, max_steps=None), r.many(boot.counts_BxG, pos, max_steps=256)
+    assert np.array_equal(exact[:, [0, 3, 4, 5]], merged[:, [0, 3, 4, 5]])
+    assert np.max(np.abs(exact[:, 1:3] - merged[:, 1:3])) < 2e-3
+    assert np.max(np.abs(exact[:, 1:3] - merged[:, 1:3])) > 0  # the merge did happen

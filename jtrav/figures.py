@@ -45,8 +45,11 @@ def roc_pr(path, curves, *, title=""):
     a.plot([0, 1], [0, 1], ls=":", c="grey")
     a.set(xlabel="false positive rate", ylabel="true positive rate", title=f"ROC {title}")
     b.set(xlabel="recall", ylabel="precision", title="precision-recall (dots: calib thresholds)", ylim=(0, 1.02))
-    a.legend(loc="lower right", fontsize=7)
-    b.legend(loc="upper right", fontsize=7)
+    if chance is not None:
+        a.legend(loc="lower right", fontsize=7)
+        b.legend(loc="upper right", fontsize=7)
+    else:
+        a.text(0.5, 0.5, "one class only: no curve", ha="center", transform=a.transAxes)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -7,13 +7,13 @@ data/default/features) -> stage 1 + stage 2 training (runs/default, resumable) -
 `--seeds N` trains and scores training seeds 0..N-1 (decoder init and data order; the world and
 its features are shared): seed 0 is runs/default itself (the one-seed run), seed k the folder
 runs/default/seed_k; runs/default/metrics_seeds.json holds the mean and std of every metric.
-`--holdout-region R` (or `all`: each region in turn) makes features with every sol of R in the
-test split (data/default/features_holdout_R) and trains runs/default/holdout_R; `all` ends with
-one table row per held-out region (runs/default/metrics_holdout.json).
+`--holdout-region R` (or `all`: each region in turn) simulates the world with every sol of R in
+the test split (`simulate --holdout-region`, cached in data/default_holdout_R), makes its features
+and trains runs/default/holdout_R; `all` ends with one table row per held-out region
+(runs/default/metrics_holdout.json).
 """
 
 import argparse
-import inspect
 import json
 import pathlib
 import sys
@@ -48,8 +48,9 @@ def parser() -> argparse.ArgumentParser:
                         "in WORKDIR, seed k in WORKDIR/seed_k, mean and std in WORKDIR/metrics_seeds.json "
                         "(default 1; each seed is another ~4-7 min of training on 2 CPU cores)")
     p.add_argument("--holdout-region", default=None, metavar="REGION|all",
-                   help="test on every sol of REGION, train on the others (features in DATA/features_holdout_REGION, "
-                        "run in WORKDIR/holdout_REGION); 'all' does each region in turn and prints one row each")
+                   help="test on every sol of REGION, train on the others (world in DATA_holdout_REGION, run in "
+                        "WORKDIR/holdout_REGION); 'all' does each region in turn and prints one row each; each is "
+                        "a simulate + features + train of its own")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     return p
 
@@ -57,16 +58,11 @@ def parser() -> argparse.ArgumentParser:
 MINUTES_PER_SEED = (4, 7)  # training + evaluation of one seed on 2 CPU cores (README, measured)
 
 
-def _features(data, out, args, progress, holdout=None):
+def _features(data, out, args, progress):
     from input_pipeline.features import build_features
 
-    kw = {}
-    if holdout is not None:
-        if "holdout_region" not in inspect.signature(build_features).parameters:
-            raise ValueError("--holdout-region: this checkout's `features` cannot hold out a region yet")
-        kw["holdout_region"] = holdout
     build_features(data, out, encoder="texture", image_size=tuple(args.image_size), workers=args.workers,
-                   progress=progress, **kw)
+                   progress=progress)
 
 
 def _train_and_score(config_file, overrides, features, workdir, seeds, stamp, progress):
@@ -113,15 +109,13 @@ def main(argv: list[str]) -> int:
         print(f"default: --seeds {args.seeds} trains {args.seeds} models, ~{lo}-{hi} min each on 2 CPU cores: "
               f"about {args.seeds * lo}-{args.seeds * hi} min after the world and features", flush=True)
 
-    stamp(f"1/4 simulate the {args.preset!r} world -> {data}")
+    from jtrav import evaluate as je
     from jtrav.sim.run import simulate
 
-    sim = simulate(data, args.preset, args.seed, workers=args.workers, progress=progress)
-    stamp(f"    {sim['simulated']} sols simulated, {sim['reused']} reused")
-
-    from jtrav import evaluate as je
-
     try:
+        stamp(f"1/4 simulate the {args.preset!r} world -> {data}")
+        sim = simulate(data, args.preset, args.seed, workers=args.workers, progress=progress)
+        stamp(f"    {sim['simulated']} sols simulated, {sim['reused']} reused")
         if args.holdout_region is None:
             stamp(f"2/4 features (texture-bank stand-in encoder) -> {features}")
             _features(data, features, args, progress)
@@ -141,9 +135,12 @@ def main(argv: list[str]) -> int:
             raise ValueError(f"--holdout-region {bad[0]!r}: the world's regions are {regions}")
         rows = []
         for region in todo:
-            feats, wd = data / f"features_holdout_{region}", workdir / f"holdout_{region}"
-            stamp(f"2/4 features with region {region!r} held out -> {feats}")
-            _features(data, feats, args, progress, holdout=region)
+            world = data.parent / f"{data.name}_holdout_{region}"
+            feats, wd = world / "features", workdir / f"holdout_{region}"
+            stamp(f"1/4 simulate the world with region {region!r} as the test split -> {world}")
+            simulate(world, args.preset, args.seed, workers=args.workers, holdout_region=region, progress=progress)
+            stamp(f"2/4 features -> {feats}")
+            _features(world, feats, args, progress)
             per = _train_and_score(args.config, overrides, feats, wd, args.seeds, stamp, progress)
             if args.seeds > 1:
                 je.write_seeds(wd, per, print_table=False)

@@ -341,3 +341,17 @@ def test_the_cut_is_the_training_splits_p90_of_every_stored_pixel(tiny_run):
     assert n == train.size and cut == pytest.approx(np.quantile(train, 0.9))
     for split in ("calib", "test"):  # the other splits would give another cut
         assert np.quantile(np.concatenate([e["track_slip"] for e in stored[split]]), 0.9) != pytest.approx(cut)
+
+
+def test_without_calib_the_runs_thresholds_and_directions_are_reused(preds):
+    test, calib = preds
+    first = je.json_safe(_metrics(test, calib))
+    m = _metrics(test, None, fallback_threshold=first["threshold"], prior=first)
+    assert m["threshold"] == first["threshold"] and m["threshold_source"] == "run"
+    for r in m["rows"]:
+        old = _row(first, r["set"], r["predictor"])
+        assert r["sign"] == old["sign"]
+        if r["set"] == "protocol":
+            assert r["threshold"] == pytest.approx(old["threshold"])
+    with pytest.raises(ValueError, match="no calib sols"):
+        _metrics(test, None)

@@ -244,20 +244,20 @@ def evaluation_tables(test, calib, *, slip_threshold, threshold, ecfg=None, clas
             if name == "ceiling" and tp["rock"][sel].any():
                 continue  # the ceiling is a slip: rocks have no interval
             s, n_filled = (raw[sel], 0) if name == "model" else jr.filled(raw[sel], fills[name])
-            sign, thr, how = 1, None, "calib"
+            sign, thr, how = 1, None, "default"  # default: no calib sols and no earlier run: high = unsafe
             c_ok = not isinstance(csel, str) and csel is not None and c_scores is not None
             if c_ok:
                 cs = c_scores[name][csel[0]] if name == "model" else jr.filled(c_scores[name][csel[0]], fills[name])[0]
             if name in jr.ORIENTED:
                 if c_ok and 0 < csel[1].sum() < csel[1].size:
-                    sign = jr.orientation(cs, csel[1])
+                    sign, how = jr.orientation(cs, csel[1]), "calib"
                 elif (set_name, name) in prior_rows:
                     sign, how = int(prior_rows[(set_name, name)].get("sign", 1)), "run"
             if set_name == "protocol":
                 if name == "model":
                     thr = threshold
                 elif c_ok and csel[1].any():
-                    thr = jm.threshold_for_max_f1(sign * cs, csel[1])
+                    thr, how = jm.threshold_for_max_f1(sign * cs, csel[1]), "calib"
                 elif prior_rows.get((set_name, name), {}).get("threshold") is not None:
                     thr, how = float(prior_rows[(set_name, name)]["threshold"]), "run"
             ranked = jm.Ranked(sign * s, unsafe, threshold=thr)

@@ -46,7 +46,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds", type=int, default=1, metavar="N",
                    help="train and score training seeds 0..N-1 (decoder init, data order; the world fixed): seed 0 "
                         "in WORKDIR, seed k in WORKDIR/seed_k, mean and std in WORKDIR/metrics_seeds.json "
-                        "(default 1; each seed is another ~4-7 min of training on 2 CPU cores)")
+                        "(default 1; each seed is another ~2-8 min of training on 2 CPU cores)")
     p.add_argument("--holdout-region", default=None, metavar="REGION|all",
                    help="test on every sol of REGION, train on the others (world in DATA_holdout_REGION, run in "
                         "WORKDIR/holdout_REGION); 'all' does each region in turn and prints one row each; each is "
@@ -55,7 +55,7 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
-MINUTES_PER_SEED = (4, 7)  # training + evaluation of one seed on 2 CPU cores (README, measured)
+MINUTES_PER_SEED = (2, 8)  # training + evaluation of one seed on 2 shared CPU cores: 2.5 min quiet, 8 min busy
 
 
 def _features(data, out, args, progress):

@@ -16,7 +16,7 @@ Rule (constants below; docs/examples.md repeats them), in the spirit of ENav's h
    the previous fit's points) and not more than HEIGHT_M / 2 above it, so rocks do not lift it.
 3. A point is a hazard if it stands more than `HEIGHT_M` (0.15 m) above its cell's plane (z is
    down, so "above" is -z). 0.15 m is ~0.3 of Perseverance's 52.5 cm wheel: rocks the wheels ride
-   up on, well under the 40 cm it can climb (MARS_FACTS), i.e. the hazards a ranking loss should
+   up on, well under the 40 cm it can climb (NASA's Mars 2020 wheels page), i.e. the hazards a ranking loss should
    place below flat driven ground.
 4. Pixels of the wheel tracks (dilated by `EXCLUDE_DILATE_PX`) are removed: driven is not a negative.
 """

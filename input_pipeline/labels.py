@@ -11,7 +11,7 @@ Rules (constants below; docs/labels.md and docs/examples.md repeat them):
   ground point below each centre, z = 0 of the rover frame at each telemetry pose, 0.33 m wide
   (`WHEEL_WIDTH_M`) across the rover's y axis.
 - Drive: from the image time, the telemetry poses that follow, until the rover origin has
-  travelled `TRACK_LENGTH_M` = 6 m (ENav's ~6 m candidate-path horizon, MARS_FACTS/PIA26073)
+  travelled `TRACK_LENGTH_M` = 6 m (ENav's ~6 m candidate-path horizon, NASA/JPL PIA26073)
   or the sol's telemetry ends; `until_next_image=True` also stops at the next image's time.
 - Sampling: along each wheel's own path (so turns in place count), at a metric step of
   `PX_STEP` = 0.5 of the camera's pixel footprint at the sample's range, and the same across the

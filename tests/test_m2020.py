@@ -39,7 +39,7 @@ def test_reader_exposes_the_contract(ci_world):
     # the frame pose is the telemetry pose at the capture time
     k = np.argmin(np.abs(tel["time"] - f.time))
     assert np.allclose(tel["position"][k], f.position, atol=0.01)
-    # stereo pair: the right camera 0.4244 m to the right of the left one (MARS_FACTS)
+    # stereo pair: the right camera 0.4244 m to the right of the left one (JPL's NavCam camera models)
     assert np.linalg.norm(f.right_model.C - f.left_model.C) == pytest.approx(0.4244, abs=1e-6)
 
 

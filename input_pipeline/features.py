@@ -29,7 +29,6 @@ from input_pipeline import hazards, labels, masks, records, segments
 
 SPLITS = ("train", "calib", "test")
 SPLIT_ALIASES = {"calibration": "calib"}
-HOLDOUT_FRACTION = 0.2
 
 
 @dataclasses.dataclass(frozen=True)

@@ -104,3 +104,9 @@ def test_only_input_errors_become_one_liners(tmp_path):
     assert launch._input_error_status(ValueError("operands could not be broadcast"), argv) is None
     assert launch._input_error_status(KeyError("track"), argv) is None
     assert launch._input_error_status(ZeroDivisionError(), argv) is None
+
+
+def test_main_job_full_preset_needs_yes(tmp_path):
+    out = _launch("default", "--preset", "full", "--data", str(tmp_path / "d"), "--workdir", str(tmp_path / "w"))
+    assert out.returncode == 2 and "add --yes to start" in out.stderr and "Traceback" not in out.stderr
+    assert not (tmp_path / "d").exists() and not (tmp_path / "w").exists()

@@ -51,6 +51,9 @@ def parser() -> argparse.ArgumentParser:
                    help="test on every sol of REGION, train on the others (world in DATA_holdout_REGION, run in "
                         "WORKDIR/holdout_REGION); 'all' does each region in turn and prints one row each; each is "
                         "a simulate + features + train of its own")
+    p.add_argument("--yes", action="store_true",
+                   help="with --preset full: start it (the paper's scale: days of CPU and ~300 GB; see "
+                        "`launch.py simulate --preset full` for the projection)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     return p
 
@@ -96,6 +99,10 @@ def main(argv: list[str]) -> int:
 
     from jtrav.configs import apply_overrides, load_config
 
+    if args.preset == "full" and not args.yes:
+        print("default: --preset full simulates the paper's 500-sol world (days of CPU, ~300 GB); "
+              "`launch.py simulate --preset full` prints the projection; add --yes to start", file=sys.stderr)
+        return 2
     if args.seeds < 1:
         print(f"default: --seeds must be >= 1, got {args.seeds}", file=sys.stderr)
         return 2

@@ -123,6 +123,9 @@ def main(argv: list[str]) -> int:
         stamp(f"1/4 simulate the {args.preset!r} world -> {data}")
         sim = simulate(data, args.preset, args.seed, workers=args.workers, progress=progress)
         stamp(f"    {sim['simulated']} sols simulated, {sim['reused']} reused")
+        from jtrav.sim.realism import format_split_counts
+
+        print(format_split_counts(sim["split_counts"]), flush=True)
         if args.holdout_region is None:
             stamp(f"2/4 features (texture-bank stand-in encoder) -> {features}")
             _features(data, features, args, progress)

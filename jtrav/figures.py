@@ -2,7 +2,7 @@
 
 The overlay follows the layout of the paper's Fig. 4: the NavCam image, the wheel tracks coloured
 by measured slip (rock negatives marked), and the predicted hazard (traversability) heat map; a
-fourth panel shows where the image-row prior alarms. The ROC / PR figure draws the model beside
+fourth panel shows the image-row prior, its alarm boundary and how much of the image it alarms on. The ROC / PR figure draws the model beside
 every reference predictor of `jtrav.references` on the same pixels.
 """
 
@@ -116,11 +116,15 @@ def hazard_overlays(path, model, examples, source, *, width, slip_threshold, ala
         if ncol == 4:
             # the row prior at each pixel: its row / image height, in the direction chosen on calib
             prior = row_prior["sign"] * np.repeat((ys / h)[:, None], out_hw[1], 1)
-            alarm = (prior >= row_prior["threshold"]).astype(float)
-            row[3].imshow(np.ma.masked_equal(alarm, 0), cmap="autumn", alpha=0.45, extent=extent, vmin=0, vmax=1)
+            thr = row_prior["threshold"]
+            # its score as a heat map (it only orders rows), the alarm boundary in cyan, and the share of
+            # the image it alarms on: a calib threshold below every row alarms everywhere, and says so
+            row[3].imshow(prior, cmap="inferno", alpha=0.6, extent=extent)
+            if prior.min() < thr <= prior.max():
+                row[3].contour(xs, ys, prior, levels=[thr], colors="cyan", linewidths=0.8)
             ra = row_prior.get("auroc")
-            row[3].set_title(f"image-row prior: alarm where it fires (AUROC "
-                             f"{'n/a' if ra is None else f'{ra:.3f}'})", fontsize=8)
+            row[3].set_title(f"image-row prior (AUROC {'n/a' if ra is None else f'{ra:.3f}'}); "
+                             f"alarms on {np.mean(prior >= thr):.0%} of the image", fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)

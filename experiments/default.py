@@ -8,11 +8,10 @@ made at 238 x 322, ~the default world's native 240 x 320, so 17 x 23 patches of 
 Stage 1 trains a 0.44M-parameter decoder (width 128, 2 blocks) and the proprio encoder for 400
 steps of 8 images; stage 2 fits the quantile head on the calib sols for 200 steps. The paper's
 ~5M decoder is `--config.model.width=320 --config.model.depth=4 --config.model.heads=5`, about
-10x slower than this on a 2-core CPU. Expected: about 4 minutes of training on 2 CPU cores
-(the whole main job ~6-7 minutes), then test-split AUROC ~0.90, AP ~0.76-0.79. The default
-world's test sols hold no track pixel above the unsafe slip (the training split's p90, ~0.124),
-so those hazard metrics separate rocks from driven terrain; Spearman rho(q50, slip) on them is
-fragile: 0.64 and 0.34 in two from-scratch runs that differed only in data order.
+10x slower than this on a 2-core CPU. Expected: about 2 minutes of training on 2 CPU cores (the
+whole main job ~8-9 minutes from a fresh clone), then on the default world's test sols a protocol
+AUROC of ~0.68 and a slip-only AUROC of ~0.56 (docs/evaluation.md has the table, its intervals
+over test sols and the spread over five training seeds).
 
 Arguments (`experiments/default.py:ARG`): `fake` trains on random batches (no dataset needed).
 """

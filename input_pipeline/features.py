@@ -39,6 +39,7 @@ class Settings:
     weights: str | None = None
     image_size: tuple[int, int] | None = None
     split_seed: int = 0
+    holdout_region: str | None = None   # every sol of this region is test (input_pipeline.splits)
     seed: int = 0
     track_length_m: float = labels.TRACK_LENGTH_M
     until_next_image: bool = False
@@ -535,7 +536,10 @@ def build_features(data, out, *, encoder: str = "texture", weights=None, image_s
     ds = _open(data)
     if not ds.sols:
         raise ValueError(f"{data}: the dataset has no sols")
-    split_of = assign_splits(ds.sols, seed=split_seed)
+    try:
+        split_of = assign_splits(ds.sols, seed=split_seed, holdout_region=settings.holdout_region)
+    except ValueError as e:
+        raise ValueError(f"{data}: {e}") from None
     cfg_file = out / "_settings.json"
     if cfg_file.is_file():
         old = json.loads(cfg_file.read_text())

@@ -126,3 +126,15 @@ def test_new_settings_change_the_fingerprint():
     base = features.Settings().fingerprint()
     for kw in ({"stereo_max_range_m": 30.0}, {"wheels": "six"}, {"hazard_max_range_m": 8.0}, {"stereo_block_size": 7}):
         assert features.Settings(**kw).fingerprint() != base
+
+
+def test_holdout_region_makes_every_sol_of_the_region_test(ci_world, tmp_path):
+    sols = m2020.open_dataset(ci_world).sols
+    region = next(s.region for s in sols if s.split != "test")   # the manifest does not make it test
+    meta = features.build_features(ci_world, tmp_path / "held", encoder=_BlockMean(), holdout_region=region,
+                                   progress=False, log=lambda *_: None)
+    split_of = {s["name"]: s["split"] for s in meta["sols"]}
+    assert {n for n, sp in split_of.items() if sp == "test"} == {s.name for s in sols if s.region == region}
+    with pytest.raises(ValueError, match="no sol has that region"):
+        features.build_features(ci_world, tmp_path / "bad", encoder=_BlockMean(), holdout_region="dune_sea",
+                                progress=False, log=lambda *_: None)

@@ -7,8 +7,8 @@ data/default/features) -> stage 1 + stage 2 training (runs/default, resumable) -
 `--seeds N` trains and scores training seeds 0..N-1 (decoder init and data order; the world and
 its features are shared): seed 0 is runs/default itself (the one-seed run), seed k the folder
 runs/default/seed_k; runs/default/metrics_seeds.json holds the mean and std of every metric.
-`--holdout-region R` (or `all`: each region in turn) simulates the world with every sol of R in
-the test split (`simulate --holdout-region`, cached in data/default_holdout_R), makes its features
+`--holdout-region R` (or `all`: each region in turn) makes features of the same world with every
+sol of R in the test split (`features --holdout-region`, cached in data/default/features_holdout_R)
 and trains runs/default/holdout_R; `all` ends with one table row per held-out region
 (runs/default/metrics_holdout.json).
 """
@@ -48,9 +48,9 @@ def parser() -> argparse.ArgumentParser:
                         "in WORKDIR, seed k in WORKDIR/seed_k, mean and std in WORKDIR/metrics_seeds.json "
                         "(default 1; each seed is another ~2-8 min of training on 2 CPU cores)")
     p.add_argument("--holdout-region", default=None, metavar="REGION|all",
-                   help="test on every sol of REGION, train on the others (world in DATA_holdout_REGION, run in "
-                        "WORKDIR/holdout_REGION); 'all' does each region in turn and prints one row each; each is "
-                        "a simulate + features + train of its own")
+                   help="test on every sol of REGION, train on the others (the same world; features in "
+                        "DATA/features_holdout_REGION, run in WORKDIR/holdout_REGION); 'all' does each region in "
+                        "turn and prints one row each; each is a features + train of its own")
     p.add_argument("--yes", action="store_true",
                    help="with --preset full: start it (the paper's scale: days of CPU and ~300 GB; see "
                         "`launch.py simulate --preset full` for the projection)")
@@ -61,11 +61,11 @@ def parser() -> argparse.ArgumentParser:
 MINUTES_PER_SEED = (2, 8)  # training + evaluation of one seed on 2 shared CPU cores: 2.5 min quiet, 8 min busy
 
 
-def _features(data, out, args, progress):
+def _features(data, out, args, progress, holdout_region=None):
     from input_pipeline.features import build_features
 
     build_features(data, out, encoder="texture", image_size=tuple(args.image_size), workers=args.workers,
-                   progress=progress)
+                   holdout_region=holdout_region, progress=progress)
 
 
 def _train_and_score(config_file, overrides, features, workdir, seeds, stamp, progress):
@@ -145,12 +145,10 @@ def main(argv: list[str]) -> int:
             raise ValueError(f"--holdout-region {bad[0]!r}: the world's regions are {regions}")
         rows = []
         for region in todo:
-            world = data.parent / f"{data.name}_holdout_{region}"
-            feats, wd = world / "features", workdir / f"holdout_{region}"
-            stamp(f"1/4 simulate the world with region {region!r} as the test split -> {world}")
-            simulate(world, args.preset, args.seed, workers=args.workers, holdout_region=region, progress=progress)
-            stamp(f"2/4 features -> {feats}")
-            _features(world, feats, args, progress)
+            # the same world, split again: the sols do not depend on their split
+            feats, wd = data / f"features_holdout_{region}", workdir / f"holdout_{region}"
+            stamp(f"2/4 features with region {region!r} as the test split -> {feats}")
+            _features(data, feats, args, progress, holdout_region=region)
             per = _train_and_score(args.config, overrides, feats, wd, args.seeds, stamp, progress)
             if args.seeds > 1:
                 je.write_seeds(wd, per, print_table=False)

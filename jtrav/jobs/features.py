@@ -35,6 +35,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=1, help="sols processed in parallel worker processes (default 1)")
     p.add_argument("--split-seed", type=int, default=0,
                    help="seed of the split rule for sols the manifest gives no split (whole sols, held out by region)")
+    p.add_argument("--holdout-region", default=None, metavar="REGION",
+                   help="domain-shift split: every sol of REGION is test whatever the manifest says, the "
+                        "others train and calib by the split rule (the world itself is unchanged)")
     p.add_argument("--seed", type=int, default=0, help="seed of the per-image row subsampling (negatives, masks, ...)")
     p.add_argument("--track-length", type=float, default=labels.TRACK_LENGTH_M,
                    help=f"metres of drive after each image whose tracks are projected (default {labels.TRACK_LENGTH_M})")
@@ -80,7 +83,8 @@ def main(argv: list[str]) -> int:
     if args.stereo_block_size is not None and (args.stereo_block_size < 1 or args.stereo_block_size % 2 == 0):
         raise UsageError(f"--stereo-block-size {args.stereo_block_size}: expected a positive odd integer")
     build_features(args.data, args.out, encoder=args.encoder, weights=args.weights, image_size=args.image_size,
-                   workers=args.workers, split_seed=args.split_seed, seed=args.seed, progress=not args.no_progress,
+                   workers=args.workers, split_seed=args.split_seed, holdout_region=args.holdout_region,
+                   seed=args.seed, progress=not args.no_progress,
                    track_length_m=args.track_length, until_next_image=args.until_next_image,
                    hazard_height_m=args.hazard_height, mask_source=args.mask_source, wheels=args.wheels,
                    hazard_max_range_m=args.hazard_max_range, stereo_max_range_m=args.stereo_max_range,

@@ -12,7 +12,7 @@ def parser() -> argparse.ArgumentParser:
                     "sols): AUROC, AP, precision, recall, F1, max-F1; slip only (high- vs low-slip driven "
                     "pixels: AUROC, AP, Spearman over pixels and intervals); rocks vs driven ground in one "
                     "range band; quantile calibration. Each beside reference predictors (image row, range, "
-                    "brightness, contrast, terrain-class lookup, interval ceiling) with 95%% intervals over "
+                    "brightness, contrast, terrain-class lookup, interval ceiling) with 95% intervals over "
                     "test sols (docs/evaluation.md). Writes metrics.json, hazard_overlays.png and roc_pr.png, "
                     "and prints the table.")
     p.add_argument("--workdir", required=True, help="a finished training run (launch.py train)")

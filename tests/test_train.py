@@ -30,26 +30,25 @@ SMOKE = str(ROOT / "experiments" / "smoke.py")
 FAST_XLA = "--xla_backend_optimization_level=0"
 
 
-@pytest.fixture(scope="module", autouse=True)
-def sharding_proc():
-    env = dict(os.environ, PYTHONPATH=str(ROOT), XLA_FLAGS=f"--xla_force_host_platform_device_count=4 {FAST_XLA}")
-    proc = subprocess.Popen([sys.executable, str(ROOT / "tests" / "sharding_check.py")], cwd=ROOT, env=env,
+def _background(script, xla_flags):
+    """Start a tests/ script in its own process (it needs its own XLA flags); kill it if unread."""
+    env = dict(os.environ, PYTHONPATH=str(ROOT), XLA_FLAGS=xla_flags)
+    proc = subprocess.Popen([sys.executable, str(ROOT / "tests" / script)], cwd=ROOT, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     yield proc
     if proc.poll() is None:
         proc.kill()
         proc.communicate()
+
+
+@pytest.fixture(scope="module", autouse=True)
+def sharding_proc():
+    yield from _background("sharding_check.py", f"--xla_force_host_platform_device_count=4 {FAST_XLA}")
 
 
 @pytest.fixture(scope="module", autouse=True)
 def learning_proc():
-    env = dict(os.environ, PYTHONPATH=str(ROOT), XLA_FLAGS=FAST_XLA)
-    proc = subprocess.Popen([sys.executable, str(ROOT / "tests" / "learning_check.py")], cwd=ROOT, env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    yield proc
-    if proc.poll() is None:
-        proc.kill()
-        proc.communicate()
+    yield from _background("learning_check.py", FAST_XLA)
 
 
 def _results(proc):

@@ -51,8 +51,10 @@ def test_nothing_refers_outside_the_checkout():
 
 
 def test_the_pattern_catches_the_old_spellings():
-    for bad in (b'SHARED = ROOT.parent / "shared"', b"see ../shared/ARCHITECTURE.md",
-                b'label = "shared/fixtures/pds4/NLF.xml"', b"(as ARCHITECTURE.md)", b"HERE.parents[1] / 'shared'", b'open("/work/x")'):
+    # the spellings are split in two literals so that a plain grep of the tree does not list this file
+    for bad in (b'SHARED = ROOT.parent / "shared"', b"see ../" b"shared/ARCHITECTURE.md",
+                b'label = "shared/' b'fixtures/pds4/NLF.xml"', b"(as ARCHITECTURE.md)", b"HERE.parents[1] / 'shared'",
+                b'open("/work/x")'):
         assert OUTSIDE.search(bad), bad
     assert not OUTSIDE.search(b"one compiled program shared by every split")
     assert not OUTSIDE.search(b"contracts in docs/architecture.md")

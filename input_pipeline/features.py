@@ -26,9 +26,7 @@ import types
 import numpy as np
 
 from input_pipeline import hazards, labels, masks, records, segments
-
-SPLITS = ("train", "calib", "test")
-SPLIT_ALIASES = {"calibration": "calib"}
+from input_pipeline.splits import SPLITS, assign_splits  # noqa: F401  (features.assign_splits: the one split policy)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -65,13 +63,6 @@ class Settings:
 
     def fingerprint(self) -> str:
         return hashlib.sha1(json.dumps(dataclasses.asdict(self), sort_keys=True).encode()).hexdigest()[:16]
-
-
-def assign_splits(sols, *, seed: int, holdout_region: str | None = None) -> dict[str, str]:
-    """Sol name -> split: the project's one split policy, `input_pipeline.splits.assign_splits`."""
-    from input_pipeline import splits
-
-    return splits.assign_splits(sols, seed=seed, holdout_region=holdout_region)
 
 
 # --------------------------------------------------------------------------------- one sol
@@ -127,12 +118,13 @@ def truth_points(model, range_HxW, uv_Nx2, pose) -> np.ndarray:
     return out
 
 
-def truth_class(truth, model, truth_HxW, uv_Nx2, pose) -> np.ndarray:
-    """Truth terrain class at each pixel's ground point (-1: no truth, or no truth range there)."""
+def truth_class(truth, model, truth_HxW, uv_Nx2, pose, *, site_Nx3=None) -> np.ndarray:
+    """Truth terrain class at each pixel's ground point (-1: no truth, or no truth range there);
+    `site_Nx3`: the pixels' `truth_points` when the caller has them already."""
     n = len(uv_Nx2)
     if truth is None or truth_HxW is None or n == 0:
         return np.full(n, -1.0, np.float32)
-    P = truth_points(model, truth_HxW, uv_Nx2, pose)
+    P = truth_points(model, truth_HxW, uv_Nx2, pose) if site_Nx3 is None else site_Nx3
     out = np.full(n, -1.0, np.float32)
     ok = np.all(np.isfinite(P), axis=1)
     c = truth.class_at(P[ok, 0], P[ok, 1])  # NaN off the grid
@@ -159,11 +151,11 @@ def ref_rows(uv_Nx2, stereo_HxW, bright_HxW, contrast_HxW, cls_N) -> np.ndarray:
 
 
 def dense_truth(truth, model, range_HxW, pose, *, n: int, rng) -> tuple[np.ndarray, np.ndarray]:
-    """Up to n visible terrain pixels (valid truth range) and the slip the rover would feel there.
+    """Up to n visible terrain pixels (valid truth range) and the slip the rover would feel there: the
+    noise-free slip of the rover standing on the point heading from its position at the image toward
+    it (`jtrav.sim.slip.vehicle_slip_toward`: vehicle scale, six wheels)."""
+    from jtrav.sim.slip import vehicle_slip_toward
 
-    With `jtrav.sim.slip.vehicle_slip_toward` (worlds with it): the noise-free slip of the rover
-    standing on the point heading from its position at the image toward it (vehicle scale, six
-    wheels). Otherwise the truth grid's static `expected_slip` (straight up the local slope)."""
     ys, xs = np.nonzero(np.isfinite(range_HxW) & (range_HxW > 0))
     if len(xs) == 0:
         return np.zeros((0, 2), np.float32), np.zeros(0, np.float32)
@@ -172,28 +164,9 @@ def dense_truth(truth, model, range_HxW, pose, *, n: int, rng) -> tuple[np.ndarr
     site = truth_points(model, range_HxW, uv, pose)
     fin = np.all(np.isfinite(site), axis=1)
     uv, site = uv[fin], site[fin]
-    toward = _vehicle_slip_toward()
-    if toward is not None:
-        slip = toward(truth, site[:, :2], np.asarray(pose.position, np.float64)[:2])
-    else:
-        slip = truth_slip_at(truth, site[:, 0], site[:, 1])
+    slip = vehicle_slip_toward(truth, site[:, :2], np.asarray(pose.position, np.float64)[:2])
     ok = np.isfinite(slip)
     return uv[ok].astype(np.float32), np.clip(slip[ok], 0, 1).astype(np.float32)
-
-
-def _vehicle_slip_toward():
-    try:
-        from jtrav.sim.slip import vehicle_slip_toward
-    except ImportError:
-        return None
-    return vehicle_slip_toward
-
-
-def truth_slip_at(truth, x, y) -> np.ndarray:
-    """Truth expected slip at SITE (x, y): nearest grid cell, NaN off the grid (`m2020.Truth.lookup`)."""
-    from input_pipeline import m2020
-
-    return m2020.truth_lookup(truth, "expected_slip", x, y)
 
 
 def interval_true_slip(truth, num: int) -> np.ndarray:
@@ -271,11 +244,12 @@ def quality_rows(acc: dict | None) -> list[dict]:
     return rows
 
 
-def negatives_report(truth, model, truth_HxW, pose, neg_uv, cls_N, hw, *, max_range_m: float) -> dict:
+def negatives_report(truth, model, truth_HxW, pose, neg_uv, cls_N, site_Nx3, hw, *, max_range_m: float) -> dict:
     """Counts for the rock negatives against truth: negative pixels on true rocks (terrain class
     'rock' at the pixel's truth ground point), and true wheel-hazard rocks in view (top point inside
     the image, within `max_range_m` of the camera, not hidden by nearer ground) found by at least one
-    negative pixel within its footprint (major semi-axis + 10 cm)."""
+    negative pixel within its footprint (major semi-axis + 10 cm). `cls_N`, `site_Nx3`: the negatives'
+    `truth_class` and `truth_points`."""
     names = list(truth.class_names)
     rock = names.index("rock") if "rock" in names else -1
     known = cls_N >= 0
@@ -302,7 +276,7 @@ def negatives_report(truth, model, truth_HxW, pose, neg_uv, cls_N, hw, *, max_ra
         ok[np.flatnonzero(ok)] = np.isfinite(t) & (t >= d[ok] - np.maximum(0.3, major[ok]))
     out["hazard_rocks_in_view"] = int(ok.sum())
     if ok.any() and len(neg_uv):
-        site = truth_points(model, truth_HxW, neg_uv, pose)
+        site = site_Nx3
         good = np.all(np.isfinite(site), axis=1)
         if good.any():
             xy = top[ok, :2]
@@ -311,12 +285,15 @@ def negatives_report(truth, model, truth_HxW, pose, neg_uv, cls_N, hw, *, max_ra
     return out
 
 
-def frame_labels(sol, k: int, segs: segments.Segments, settings: Settings, sol_index: int) -> dict:
+def frame_labels(sol, k: int, segs: segments.Segments, settings: Settings, sol_index: int, *,
+                 true_slip_S=None) -> dict:
     """Labels of frame k of a sol (everything but the features); `skip` when no track pixel is visible.
 
     Every label reads the stereo range of the frame's own left/right pair; a synthetic sol's truth
     (ray-cast range, terrain) is read only for the evaluation fields (truth_class of the refs,
-    dense truth, seg_true_slip) and the reports in `stats`."""
+    dense truth, seg_true_slip) and the reports in `stats`. `true_slip_S`: the sol's
+    `interval_true_slip`, read once per sol by the caller (read here when None)."""
+    segs_true_slip = interval_true_slip(sol.truth, segs.num) if true_slip_S is None else true_slip_S
     from jtrav.deploy import frames as rf
 
     fr = sol.frames[k]
@@ -349,29 +326,30 @@ def frame_labels(sol, k: int, segs: segments.Segments, settings: Settings, sol_i
     t_uv, t_seg = track.uv_Nx2[vis], local[track.seg_N[vis]]
     keep = _subsample(len(t_uv), settings.max_track, rng)
     bright, contrast = image_stats(image, bits)
-    true_slip = interval_true_slip(sol.truth, segs.num)
     ex = {
         "image_hw": np.array(hw, np.int32), "sol_index": sol_index, "frame_index": k,
         "track_uv": t_uv[keep].astype(np.float32), "track_seg": t_seg[keep].astype(np.int32),
         "track_slip": segs.slip_S[win_seg][t_seg[keep]].astype(np.float32),
         "seg_psd": segs.psd_SxF[win_seg], "seg_slip": segs.slip_S[win_seg].astype(np.float32),
-        "seg_true_slip": true_slip[win_seg].astype(np.float32),
+        "seg_true_slip": segs_true_slip[win_seg].astype(np.float32),
     }
     ex["track_ref"] = ref_rows(t_uv[keep], range_img, bright, contrast,
                                truth_class(sol.truth, model, truth_img, t_uv[keep], pose))
     neg_all = hazards.hazard_pixels(model, range_img, exclude_uv=track.uv_Nx2, cell_m=settings.hazard_cell_m,
                                     height_m=settings.hazard_height_m, max_range_m=settings.hazard_max_range_m)
-    neg = neg_all[_subsample(len(neg_all), settings.max_neg, rng)]
-    ex["neg_uv"] = neg.astype(np.float32)
-    ex["neg_ref"] = ref_rows(neg, range_img, bright, contrast, truth_class(sol.truth, model, truth_img, neg, pose))
-    if sol.truth is not None and truth_img is not None:
-        cls_all = truth_class(sol.truth, model, truth_img, neg_all, pose)
-        stats["negatives_truth"] = negatives_report(sol.truth, model, truth_img, pose, neg_all, cls_all, hw,
+    pick = _subsample(len(neg_all), settings.max_neg, rng)
+    has_truth = sol.truth is not None and truth_img is not None
+    site_all = truth_points(model, truth_img, neg_all, pose) if has_truth else None  # once per frame
+    cls_all = truth_class(sol.truth, model, truth_img, neg_all, pose, site_Nx3=site_all)
+    ex["neg_uv"] = neg_all[pick].astype(np.float32)
+    ex["neg_ref"] = ref_rows(neg_all[pick], range_img, bright, contrast, cls_all[pick])
+    if has_truth:
+        stats["negatives_truth"] = negatives_report(sol.truth, model, truth_img, pose, neg_all, cls_all, site_all, hw,
                                                     max_range_m=settings.hazard_max_range_m)
     mask_uv, used = masks.expand(image, t_uv, source=settings.mask_source,
                                  mask_path=masks.default_mask_path(fr.left), min_cover=settings.mask_min_cover)
     ex["mask_uv"] = mask_uv[_subsample(len(mask_uv), settings.max_mask, rng)].astype(np.float32)
-    if sol.truth is not None and truth_img is not None:
+    if has_truth:
         ex["dense_uv"], ex["dense_slip"] = dense_truth(sol.truth, model, truth_img, pose, n=settings.max_dense, rng=rng)
     else:
         ex["dense_uv"], ex["dense_slip"] = np.zeros((0, 2), np.float32), np.zeros(0, np.float32)
@@ -384,6 +362,7 @@ def frame_labels(sol, k: int, segs: segments.Segments, settings: Settings, sol_i
 def sol_examples(sol, sol_index: int, encoder, settings: Settings, stats: dict, *, progress=None):
     """Yield the examples of one sol (features included), counting into `stats` as it goes."""
     segs = segments.build_segments(sol.telemetry, name=str(sol.path / "telemetry.npz"))
+    true_slip_S = interval_true_slip(sol.truth, segs.num)
     stats.update({"frames": len(sol.frames), "examples": 0, "skipped_no_track": 0, "track_px": 0,
                   "visible_px": 0, "negatives": 0, "mask_px": 0, "dense": 0, "mask_sources": {},
                   "stereo_valid_px": 0, "image_px": 0})
@@ -406,7 +385,7 @@ def sol_examples(sol, sol_index: int, encoder, settings: Settings, stats: dict, 
         return out
 
     for k in range(len(sol.frames)):
-        lab = frame_labels(sol, k, segs, settings, sol_index)
+        lab = frame_labels(sol, k, segs, settings, sol_index, true_slip_S=true_slip_S)
         st = lab["stats"]
         for key in ("track_px", "visible_px", "negatives", "mask_px", "dense", "stereo_valid_px", "image_px"):
             stats[key] += st.get(key, 0)

@@ -7,7 +7,7 @@ import sys
 import numpy as np
 import pytest
 
-from input_pipeline import hazards, pipeline, records, shard_reader
+from input_pipeline import hazards, pipeline, records, shard_reader, splits
 
 GRID, DIM, NF = (3, 4), 8, 5
 
@@ -256,7 +256,7 @@ def test_features_job_end_to_end(ci_world, tmp_path):
     ds = m2020.open_dataset(world)
     assert [s["name"] for s in meta["sols"]] == [s.name for s in ds.sols]
     assert meta["encoder"]["name"] == "block-mean" and meta["grid"] == [3, 4] and meta["F"] == 297
-    manifest = {s.name: features.SPLIT_ALIASES.get(s.split, s.split) for s in ds.sols}
+    manifest = {s.name: splits.ALIASES.get(s.split, s.split) for s in ds.sols}
     assert {s["name"]: s["split"] for s in meta["sols"]} == manifest
     skipped = sum(s["skipped_no_track"] for s in meta["sols"])
     assert skipped >= len(ds.sols)  # at least each sol's last image: no drive follows it

@@ -72,17 +72,12 @@ def eval_loader(source, split, *, uncapped=True, max_sizes=None):
         return source.loader(split, seed=0, num_epochs=1, shuffle=False), True
     from input_pipeline import pipeline
 
-    sizes = dict(max_sizes or {})
-    can = hasattr(pipeline, "STORED")  # the pipeline's uncapped read (a row axis sized None)
-    if uncapped and can:
-        sizes = {"track": None, "seg": None, "neg": None, "dense": None, "mask": 1}
-    elif uncapped:
-        warnings.warn("this input pipeline has no uncapped read: evaluation uses the per-image caps "
-                      f"{sizes}", stacklevel=2)
+    # uncapped: every row axis at its largest stored size (None), masks not scored
+    sizes = {"track": None, "seg": None, "neg": None, "dense": None, "mask": 1} if uncapped else dict(max_sizes or {})
     loader = pipeline.make_loader(source.dir, split, batch_size=source.host_batch, seed=0, num_epochs=1,
                                   shuffle=False, max_sizes=sizes, num_threads=source.cfg.num_threads,
                                   prefetch=source.cfg.prefetch)
-    return loader, bool(uncapped and can)
+    return loader, bool(uncapped)
 
 
 def predict_split(model, source, split, *, max_batches=None, keep_examples=0, progress=True,

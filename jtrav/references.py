@@ -22,8 +22,7 @@ import numpy as np
 
 TRIVIAL = ("row", "range", "brightness", "contrast")
 TRUTH = ("terrain_lookup", "ceiling")
-REFERENCES = TRIVIAL + TRUTH
-REF_COLUMNS = ("range_m", "brightness", "contrast", "truth_class")  # = input_pipeline.records.REF_COLUMNS
+# columns of the examples' track_ref / neg_ref rows (input_pipeline.records.REF_COLUMNS)
 _COLUMN = {"range": 0, "brightness": 1, "contrast": 2}
 ORIENTED = TRIVIAL  # references whose direction is chosen on calib; the truth ones are slip already
 

@@ -198,9 +198,9 @@ def main(argv=None):
     args = ap.parse_args(argv)
     backend = jax.default_backend()
     dtype = args.dtype or ("float32" if backend == "cpu" else "bfloat16")
+    print(f"backend {backend}: {jax.device_count()} x {jax.devices()[0].device_kind}, compute dtype {dtype}")
+    sets, cfg = shape_sets(args.batch)
     if args.loop:
-        print(f"backend {backend}: {jax.device_count()} x {jax.devices()[0].device_kind}, compute dtype {dtype}")
-        sets, cfg = shape_sets(args.batch)
         print(f"{'shapes':8s} {'batch':>5s} {'log_every':>9s} {'steps':>5s} {'per-step steps/s':>16s} "
               f"{'window steps/s':>14s} {'ratio':>6s} {'CPU ms/step':>15s}   runs (per-step | window)")
         for name in args.shapes:
@@ -212,11 +212,9 @@ def main(argv=None):
                   f"   {runs}", flush=True)
         return 0
     n = args.matmul or (2048 if backend == "cpu" else 8192)
-    print(f"backend {backend}: {jax.device_count()} x {jax.devices()[0].device_kind}, compute dtype {dtype}")
     peak_dev, t_mm = matmul_peak(jnp.dtype(dtype), n, args.repeat)
     peak = peak_dev * jax.device_count()  # the same matmul on every device at once
     print(f"matmul peak: {n}^3 {dtype} in {t_mm * 1e3:.2f} ms = {peak_dev / 1e12:.3f} TFLOP/s per device")
-    sets, cfg = shape_sets(args.batch)
     print(f"{'shapes':8s} {'batch':>5s} {'tokens':>6s} {'D':>5s} {'decoder':>9s} {'compile s':>9s} {'step ms':>9s} "
           f"{'steps/s':>8s} {'GFLOP/step':>10s} {'TFLOP/s':>8s} {'% peak':>7s}")
     for name in args.shapes:

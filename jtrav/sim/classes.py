@@ -19,7 +19,7 @@ class TerrainClass:
     name: str
     albedo: tuple            # (mean, sd) of the visible albedo
     slip: tuple              # (theta50_deg, width_deg, ceiling, flat-ground slip) of the uphill logistic
-    micro: str               # micro-geometry recipe (terrain.MICRO), or "rock" (stamped rocks, not blended)
+    micro: str               # micro-geometry recipe (the recipes of terrain.make_terrain), or "rock" (stamped rocks, not blended)
     rock_affinity: float     # rock cover relative to the region's k
     planner_cost: float      # cost per metre of a wheel on it, before the sol's route policy
     hardness: float          # vibration transmitted by wheel impacts (1 = bedrock)

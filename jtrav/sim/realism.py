@@ -201,20 +201,13 @@ def track_pixels_per_segment(tel, frames, ranges, left_model, *, stride=TRACK_FR
     default settings) but through the truth range, on every `stride`-th frame, scaled by `stride`."""
     import types
 
-    from input_pipeline import labels
+    from input_pipeline import labels, segments
     from jtrav.deploy import frames as fr
 
     start, end = np.asarray(tel["segment_start_time"]), np.asarray(tel["segment_end_time"])
-    pos = np.asarray(tel["position"], np.float64)
-    dist = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pos, axis=0), axis=1))])
-
-    def at_time(t):
-        t = np.asarray(t, np.float64)
-        k = np.searchsorted(start, t, side="right") - 1
-        ok = (k >= 0) & (t < end[np.clip(k, 0, len(end) - 1)])
-        return np.where(ok, k, -1)
-
-    segs = types.SimpleNamespace(dist_T=dist, at_time=at_time)
+    # the two fields of segments.Segments that project_track reads (no spectra needed here)
+    segs = types.SimpleNamespace(dist_T=segments.cumulative_distance(np.asarray(tel["position"], np.float64)),
+                                 at_time=lambda t: segments.interval_of(start, end, t))
     hw = (int(left_model.height), int(left_model.width))
     count = np.zeros(len(start), np.float64)
     for k in range(0, len(frames["time"]), stride):

@@ -13,7 +13,7 @@ from scipy import ndimage
 
 from jtrav.sim import classes as classlib
 from jtrav.sim import rocks as rocklib
-from jtrav.sim.grid import bilinear, reflect_coord, reflect_index  # noqa: F401  (re-exported)
+from jtrav.sim.grid import bilinear, reflect_index  # noqa: F401  (bilinear re-exported: tests import it from here)
 from jtrav.sim.presets import REGIONS
 
 

@@ -593,11 +593,17 @@ def format_seeds_table(s: dict) -> str:
 def evaluate_seeds(workdir, seeds: int, data_dir=None, *, progress=True, figures=True, print_table=True) -> dict:
     """Evaluate seed_workdir(workdir, k) for k < seeds; writes workdir/metrics_seeds.json
     (metrics_seeds_<data folder name>.json for another dataset)."""
+    name = "metrics_seeds.json" if data_dir is None else f"metrics_seeds_{pathlib.Path(str(data_dir)).name}.json"
+    if data_dir is not None and data_dir != "fake" and is_raw_dataset(data_dir):
+        # the seeds share their features settings: encode the raw sols once, under seed 0's run
+        run_file = pathlib.Path(workdir) / "run.json"
+        if not run_file.is_file():
+            raise FileNotFoundError(f"{run_file}: not a finished training run (no run.json)")
+        data_dir = features_for_raw(workdir, json.loads(run_file.read_text()), data_dir, progress=progress)
     per = []
     for k in range(int(seeds)):
         wd = seed_workdir(workdir, k)
         per.append(evaluate(wd, data_dir, progress=progress, figures=figures and k == 0, print_table=False))
-    name = "metrics_seeds.json" if data_dir is None else f"metrics_seeds_{pathlib.Path(str(data_dir)).name}.json"
     return write_seeds(workdir, per, print_table=print_table, name=name)
 
 

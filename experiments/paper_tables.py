@@ -67,12 +67,31 @@ def get_config(arg=None):
     c.row = row
     return c
 
-# The paper's own results go in a table of their own; only orderings are compared with ours.
+# The paper's own results (Chiu et al., "Learning to Drive on Mars", Tables I and II: 35 held-out
+# Mars 2020 sols, frozen DINOv2 ViT-L/14 features, mean +- std over 5 seeds). They go in a table of
+# their own: the settings differ (real images and a foundation encoder against a synthetic world and a
+# stand-in encoder), so jtrav's sweep compares orderings of the rows, never values. `means` holds the
+# same numbers as floats for that comparison; "spearman" is the paper's quantile rho (q50 vs slip on
+# driven pixels), reported for Table I's rows only.
 PAPER = {
-    "note": ("The paper's Tables I and II report its method above every baseline (V-STRONG, STERLING, "
-             "Castro et al.) and above both ablations (lambda_MM = 0, no Rank-N-Contrast) on its Mars 2020 "
-             "data. Its figures were not at hand offline when this file was written, so they are not "
-             "transcribed here (no number below is the paper's); the comparison in the analysis is of "
-             "orderings only, on a synthetic world with a stand-in encoder."),
-    "columns": [], "rows": {},
+    "source": "Chiu et al., Learning to Drive on Mars (JPL / USC), Tables I and II",
+    "columns": ["auroc", "ap", "precision", "recall", "f1", "spearman"],
+    "rows": {
+        "ours": ["0.874 ± 0.003", "0.878 ± 0.004", "0.835 ± 0.011", "0.695 ± 0.020", "0.758 ± 0.008", "0.721 ± 0.007"],
+        "ours_no_mm": ["0.723 ± 0.022", "0.745 ± 0.016", "-", "-", "-", "0.316 ± 0.051"],
+        "ours_no_rnc": ["0.778 ± 0.009", "0.765 ± 0.017", "-", "-", "-", "0.703 ± 0.007"],
+        "vstrong": ["0.645 ± 0.016", "0.670 ± 0.014", "0.958 ± 0.010", "0.118 ± 0.011", "0.210 ± 0.017", "-"],
+        "sterling": ["0.636 ± 0.010", "0.612 ± 0.012", "0.751 ± 0.088", "0.080 ± 0.054", "0.137 ± 0.089", "-"],
+        "castro": ["0.816 ± 0.013", "0.802 ± 0.019", "0.794 ± 0.017", "0.486 ± 0.034", "0.602 ± 0.030", "-"],
+    },
+    "means": {
+        "ours": {"auroc": 0.874, "ap": 0.878, "precision": 0.835, "recall": 0.695, "f1": 0.758, "spearman": 0.721},
+        "ours_no_mm": {"auroc": 0.723, "ap": 0.745, "spearman": 0.316},
+        "ours_no_rnc": {"auroc": 0.778, "ap": 0.765, "spearman": 0.703},
+        "vstrong": {"auroc": 0.645, "ap": 0.670, "precision": 0.958, "recall": 0.118, "f1": 0.210},
+        "sterling": {"auroc": 0.636, "ap": 0.612, "precision": 0.751, "recall": 0.080, "f1": 0.137},
+        "castro": {"auroc": 0.816, "ap": 0.802, "precision": 0.794, "recall": 0.486, "f1": 0.602},
+    },
+    "note": ("Precision, recall and F1 are at each paper's own operating point; the paper gives no F1 for the "
+             "ablations and no rank correlation for the baselines ('-')."),
 }

@@ -30,8 +30,10 @@ import time
 
 import numpy as np
 
+from input_pipeline import DEFAULT_ENCODER, DEFAULT_GEOMETRY
 from jtrav import objectives  # the tables config imports it too: no extra cost
 from jtrav.errors import ConfigError, ConfigFileError, UsageError
+from jtrav.sim.presets import FEATURES_IMAGE_SIZE
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 DONE = "sweep_done.json"
@@ -154,15 +156,15 @@ def ensure_data(workdir, *, quick, data=None, workers=2, log=print) -> pathlib.P
         if not (data / "metadata.json").is_file():
             raise UsageError(f"--data {data}: not a features dataset (no metadata.json)")
         return data
-    if quick:
-        world, feats, preset, size = pathlib.Path(workdir) / "data" / "ci", pathlib.Path(workdir) / "data" / "ci_features", "ci", (112, 154)
-    else:
-        world, feats, preset, size = ROOT / "data" / "default", ROOT / "data" / "default" / "features", "default", (238, 322)
+    if quick:  # the texture bank alone: the plumbing at the smallest size
+        world, feats, preset, geometry = pathlib.Path(workdir) / "data" / "ci", pathlib.Path(workdir) / "data" / "ci_features", "ci", None
+    else:  # the main job's features, with its default encoder and geometry channels
+        world, feats, preset, geometry = ROOT / "data" / "default", ROOT / "data" / "default" / "features", "default", DEFAULT_GEOMETRY
     if not (feats / "metadata.json").is_file():
         log(f"making the {preset!r} world and its features -> {feats}")
         simulate(world, preset, 0, workers=workers, progress=False)
-        build_features(world, feats, encoder="texture", image_size=size, workers=workers, progress=False,
-                       log=lambda *a, **k: None)
+        build_features(world, feats, encoder=DEFAULT_ENCODER, image_size=FEATURES_IMAGE_SIZE[preset], workers=workers,
+                       progress=False, log=lambda *a, **k: None, geometry=geometry)
     return feats
 
 
@@ -391,6 +393,28 @@ def _fmt(stat, with_ci=True) -> str:
     return s
 
 
+def orderings(res) -> list[dict]:
+    """Per metric of the paper's table: the rows both report, in the paper's order and in ours (means
+    over seeds), and how many pairs of rows the two put in the same order."""
+    means = (res.get("paper") or {}).get("means") or {}
+    ours = {}
+    for r in res["rows"]:
+        for metric in ("auroc", "ap", "precision", "recall", "f1", "spearman"):
+            stat = (r.get("slip" if metric == "spearman" else "protocol") or {}).get(metric) or {}
+            if stat.get("mean") is not None:
+                ours.setdefault(metric, {})[r["row"]] = stat["mean"]
+    out = []
+    for metric in (res.get("paper") or {}).get("columns", []):
+        both = [k for k in means if metric in means[k] and k in ours.get(metric, {})]
+        if len(both) < 2:
+            continue
+        pairs = [(a, b) for i, a in enumerate(both) for b in both[i + 1:]]
+        agree = sum((means[a][metric] - means[b][metric]) * (ours[metric][a] - ours[metric][b]) > 0 for a, b in pairs)
+        out.append({"metric": metric, "paper": sorted(both, key=lambda k: -means[k][metric]),
+                    "ours": sorted(both, key=lambda k: -ours[metric][k]), "agree": int(agree), "pairs": len(pairs)})
+    return out
+
+
 ANALYSIS_MARK = "<!-- analysis: text below this line is kept when the sweep rewrites this file -->"
 
 
@@ -422,7 +446,6 @@ def format_markdown(res, *, figure=None, keep="") -> str:
 
     table("Table II: baselines (protocol: unsafe = high-slip driven pixels or rocks; P/R/F1 at the calib threshold)",
           "protocol", list(TABLE_II), "II")
-    lines_before = len(lines)
     lines.extend(["## Table I: ablations", "", "| row | seeds | protocol auroc | protocol ap | spearman (q50 or hazard vs slip) |",
                   "| --- | --- | --- | --- | --- |"])
     for r in res["rows"] + res["references"]:
@@ -431,7 +454,6 @@ def format_markdown(res, *, figure=None, keep="") -> str:
         lines.append(f"| {r['label']} | {len(r['seeds']) or '-'} | {_fmt(r['protocol'].get('auroc'))} | "
                      f"{_fmt(r['protocol'].get('ap'))} | {_fmt(r['slip'].get('spearman'))} |")
     lines.append("")
-    del lines_before
     table("Slip only (driven pixels: high slip against the rest; Spearman over pixels and over intervals)",
           "slip", list(SLIP), None)
     table("Rocks against driven ground at the same stereo range (rock_band)", "rock_band", list(ROCK), None)
@@ -445,12 +467,23 @@ def format_markdown(res, *, figure=None, keep="") -> str:
     lines.append("")
     paper = res.get("paper") or {}
     lines.extend(["## The paper's own results (a separate table: only orderings are compared)", ""])
+    labels = {r["row"]: r["label"] for r in res["rows"]}
+    if paper.get("source"):
+        lines.extend([f"From {paper['source']}.", ""])
     if paper.get("rows"):
         lines.extend(["| row | " + " | ".join(paper["columns"]) + " |", "| --- | " + " | ".join("---" for _ in paper["columns"]) + " |"])
-        lines.extend(f"| {k} | " + " | ".join(str(v) for v in vals) + " |" for k, vals in paper["rows"].items())
+        lines.extend(f"| {labels.get(k, k)} | " + " | ".join(str(v) for v in vals) + " |" for k, vals in paper["rows"].items())
         lines.append("")
     if paper.get("note"):
         lines.extend([paper["note"], ""])
+    order = orderings(res)
+    if order:
+        lines.extend(["Orderings, the paper's against ours (means over seeds; a pair of rows agrees when both put them "
+                      "in the same order):", "", "| metric | paper | ours | pairs in the same order |",
+                      "| --- | --- | --- | --- |"])
+        lines.extend(f"| {o['metric']} | {' > '.join(o['paper'])} | {' > '.join(o['ours'])} | "
+                     f"{o['agree']} of {o['pairs']} |" for o in order)
+        lines.append("")
     if figure:
         lines.extend(["## Latent features (like the paper's Fig. 5)", "", f"![latents]({figure})", "",
                       "PCA and t-SNE of held-out (test sol) track-pixel decoder features, coloured by slip, "

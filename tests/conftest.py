@@ -61,7 +61,7 @@ def ci_world(tmp_path_factory) -> pathlib.Path:
 # The ci world's texture-bank features at ~native resolution (8 x 11 patches of 14 px), made once
 # per session with two worker processes: what `launch.py features --data W --image-size 112 154
 # --workers 2` and `launch.py sweep --quick` make of the ci world. Read-only: copy before changing.
-CI_IMAGE_SIZE = (112, 154)
+CI_IMAGE_SIZE = (112, 154)  # written out, and checked against the preset's own (test_sweep.py)
 
 
 @pytest.fixture(scope="session")

@@ -116,3 +116,56 @@ def test_calibration_is_tabled_for_the_objectives_with_quantiles(tmp_path):
     cal = {e["row"]: e["calibration_q10_q90"] for e in res["rows"]}
     assert cal["vstrong"] is None and cal["castro"] is None
     assert cal["ours"]["mean"] == cal["sterling"]["mean"] == 0.75
+
+
+def test_the_paper_table_and_its_orderings_against_ours():
+    """The paper's rows are printed in a table of their own, and each metric's ordering of the rows
+    is compared with ours pair by pair (a reversed pair counts as disagreement)."""
+    from experiments import paper_tables
+    from jtrav import sweep
+
+    def row(key, auroc, rho):
+        return {"row": key, "label": paper_tables.ROWS[key][3], "protocol": {"auroc": {"mean": auroc}},
+                "slip": {"spearman": {"mean": rho}}}
+
+    # paper: ours 0.874 > castro 0.816 > vstrong 0.645 on AUROC; here castro is put first
+    res = {"rows": [row("ours", 0.80, 0.5), row("castro", 0.85, None), row("vstrong", 0.70, 0.1)],
+           "paper": paper_tables.PAPER}
+    order = {o["metric"]: o for o in sweep.orderings(res)}
+    assert order["auroc"]["paper"] == ["ours", "castro", "vstrong"]
+    assert order["auroc"]["ours"] == ["castro", "ours", "vstrong"]
+    assert (order["auroc"]["agree"], order["auroc"]["pairs"]) == (2, 3)
+    assert "spearman" not in order  # the paper gives rho for ours only among these rows
+    res["rows"].append(row("ours_no_mm", 0.75, 0.6))  # paper: 0.316 below ours' 0.721; here above
+    order = {o["metric"]: o for o in sweep.orderings(res)}
+    assert (order["spearman"]["agree"], order["spearman"]["pairs"]) == (0, 1)
+    res["sweep"] = {"world": {}, "quick": False, "encoder": "e", "data_dir": "d", "commit": "c",
+                    "seeds_requested": [0], "slip_unsafe_threshold": 0.1, "test_sols": [], "n_boot": 10}
+    res["references"] = []
+    for r in res["rows"]:
+        r.update(seeds=[0], tables=["I", "II"], calib_selection_scores=None, n_candidates=1, overrides=[], run_s=[])
+    md = sweep.format_markdown(res)
+    assert "| ours (full: L_rank + L_mask + L_MM) | 0.874 ± 0.003 |" in md and "| auroc | ours > castro > ours_no_mm > vstrong | castro > ours > ours_no_mm > vstrong | 5 of 6 |" in md
+
+
+def test_the_sweep_makes_the_main_jobs_features(tmp_path, monkeypatch):
+    """One owner: the full sweep's missing dataset is made with the main job's encoder, geometry
+    channels and image size, and the ci size the tests' features use is the preset's."""
+    from conftest import CI_IMAGE_SIZE
+    from input_pipeline import features
+    from jtrav import sweep
+    from jtrav.jobs import default
+    from jtrav.sim import run
+    from jtrav.sim.presets import FEATURES_IMAGE_SIZE
+
+    calls = []
+    monkeypatch.setattr(run, "simulate", lambda world, preset, seed, **k: calls.append(("sim", world, preset, seed)))
+    monkeypatch.setattr(features, "build_features", lambda world, out, **k: calls.append(("features", out, k)))
+    monkeypatch.setattr(sweep, "ROOT", tmp_path)
+    assert sweep.ensure_data(tmp_path / "w", quick=False, log=lambda *a: None) == tmp_path / "data" / "default" / "features"
+    (_, world, preset, seed), (_, out, k) = calls
+    args = default.parser().parse_args([])
+    assert (preset, seed, world) == (args.preset, args.seed, tmp_path / "data" / "default")
+    assert out == default.features_folder(world, args)
+    assert (k["encoder"], k["geometry"], tuple(k["image_size"])) == (args.encoder, args.geometry, tuple(args.image_size))
+    assert tuple(args.image_size) == FEATURES_IMAGE_SIZE["default"] and CI_IMAGE_SIZE == FEATURES_IMAGE_SIZE["ci"]

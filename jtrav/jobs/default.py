@@ -20,8 +20,9 @@ import pathlib
 import sys
 import time
 
+from input_pipeline import DEFAULT_ENCODER, DEFAULT_GEOMETRY
 from jtrav.errors import DataError, UsageError
-from jtrav.sim.presets import PRESETS
+from jtrav.sim.presets import FEATURES_IMAGE_SIZE, PRESETS
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 
@@ -41,9 +42,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--workdir", default=None, help="run folder (default: runs/<preset> in the repository)")
     p.add_argument("--config", default=str(ROOT / "experiments" / "default.py"),
                    help="training config (default: experiments/default.py)")
-    p.add_argument("--image-size", type=int, nargs=2, metavar=("H", "W"), default=(238, 322),
-                   help="size the texture encoder resizes each frame to (default 238 322: ~the default "
-                        "world's native 240 x 320, 17 x 23 patches of 14 px)")
+    p.add_argument("--image-size", type=int, nargs=2, metavar=("H", "W"), default=FEATURES_IMAGE_SIZE["default"],
+                   help="size the texture encoder resizes each frame to (default {} {}: ~the default world's native "
+                        "240 x 320, 17 x 23 patches of 14 px)".format(*FEATURES_IMAGE_SIZE["default"]))
     p.add_argument("--encoder", choices=("texture", "texture-v2"), default=DEFAULT_ENCODER,
                    help=f"stand-in encoder of the features (default {DEFAULT_ENCODER}; docs/encoders.md)")
     p.add_argument("--geometry", choices=("none", "geom-v1"), default=DEFAULT_GEOMETRY,
@@ -66,8 +67,6 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
-# chosen on calib numbers (docs/encoders.md, "Which default"): the stereo geometry channels on texture-bank-v1
-DEFAULT_ENCODER, DEFAULT_GEOMETRY = "texture", "geom-v1"
 MINUTES_PER_SEED = (2, 8)  # training + evaluation of one seed on 2 shared CPU cores: 2.5 min quiet, 8 min busy
 
 

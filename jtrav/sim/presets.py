@@ -9,6 +9,11 @@ import ml_collections
 
 PRESETS = ("ci", "default", "full")
 
+# The size each preset's frames are resized to for the encoder (H, W), a multiple of its 14-px
+# patches close to the native NavCam size: ci 120 x 160 -> 112 x 154 (8 x 11 patches), default
+# 240 x 320 -> 238 x 322 (17 x 23). The main job, the sweep and the tests' ci features use it.
+FEATURES_IMAGE_SIZE = {"ci": (112, 154), "default": (238, 322)}
+
 from jtrav.sim.classes import CLASS_INDEX, CLASSES  # noqa: F401  (index -> name; one record per class there)
 
 # Regions: log-odds biases of each class (softmax over smooth random fields), large-scale tilt

@@ -29,6 +29,7 @@ import numpy as np
 
 from input_pipeline import hazards, labels, masks, records, segments
 from input_pipeline.splits import SPLITS, assign_splits  # noqa: F401  (features.assign_splits: the one split policy)
+from jtrav.errors import DataError, UsageError, read_json
 
 
 @dataclasses.dataclass(frozen=True)
@@ -94,7 +95,7 @@ def image_bits(sol, image) -> int:
     if bits is None:
         bits = 8 if image.dtype == np.uint8 else 12
     if int(bits) not in (8, 10, 12, 14, 16):
-        raise ValueError(f"{sol.path / 'sol.json'}: field 'image_bits' is {bits!r}, expected 8, 10, 12, 14 or 16")
+        raise DataError(f"{sol.path / 'sol.json'}: field 'image_bits' is {bits!r}, expected 8, 10, 12, 14 or 16")
     return int(bits)
 
 
@@ -209,7 +210,7 @@ def interval_true_slip(truth, num: int) -> np.ndarray:
         return np.full(num, np.nan, np.float32)
     e = np.asarray(iv["expected_slip"], np.float32)
     if e.shape != (num,):
-        raise ValueError(f"{truth.path / 'intervals.npz'}: field 'expected_slip' has {e.shape[0]} rows, "
+        raise DataError(f"{truth.path / 'intervals.npz'}: field 'expected_slip' has {e.shape[0]} rows, "
                          f"the telemetry has {num} intervals")
     return e
 
@@ -410,7 +411,7 @@ def sol_examples(sol, sol_index: int, encoder, settings: Settings, stats: dict, 
         imgs = [p["image"] for p in pending]
         shapes = {im.shape for im in imgs}
         if len(shapes) != 1:
-            raise ValueError(f"sol {sol.name}: left images of different sizes {sorted(shapes)} in one batch")
+            raise DataError(f"sol {sol.name}: left images of different sizes {sorted(shapes)} in one batch")
         batch = np.stack(imgs + [imgs[-1]] * (settings.encode_batch - len(imgs)))  # one shape: one compile
         f = np.asarray(encoder(batch), np.float32)[: len(imgs)]
         if settings.geometry:
@@ -562,29 +563,27 @@ def build_features(data, out, *, encoder: str = "texture", weights=None, image_s
 
     settings = dataclasses.replace(settings, geometry=geometry.check_name(settings.geometry))
     if settings.wheels not in labels.WHEEL_SETS:
-        raise ValueError(f"wheels must be one of {tuple(labels.WHEEL_SETS)}, got {settings.wheels!r}")
+        raise UsageError(f"wheels must be one of {tuple(labels.WHEEL_SETS)}, got {settings.wheels!r}")
     if settings.mask_source not in masks.SOURCES:
-        raise ValueError(f"mask_source must be one of {masks.SOURCES}, got {settings.mask_source!r}")
+        raise UsageError(f"mask_source must be one of {masks.SOURCES}, got {settings.mask_source!r}")
     out = pathlib.Path(out)
     out.mkdir(parents=True, exist_ok=True)
     ds = _open(data)
     if not ds.sols:
-        raise ValueError(f"{data}: the dataset has no sols")
+        raise DataError(f"{data}: the dataset has no sols")
     try:
         split_of = assign_splits(ds.sols, seed=split_seed, holdout_region=settings.holdout_region)
     except ValueError as e:
-        raise ValueError(f"{data}: {e}") from None
+        raise DataError(f"{data}: {e}") from None
     cfg_file = out / "_settings.json"
     from jtrav.sim.files import remove_stale_parts
 
     remove_stale_parts(out, (".tmp",))  # what a killed run was writing (never a finished file)
     remove_stale_parts(out / "_sols", (".tmp",))
     if cfg_file.is_file():
-        from input_pipeline.m2020 import _json
-
-        old = _json(cfg_file, "features settings")  # damaged: a DataError naming it
+        old = read_json(cfg_file, "features settings")  # damaged: a DataError naming it
         if not isinstance(old, dict) or old.get("fingerprint") != settings.fingerprint():
-            raise ValueError(f"{out} holds features made with other settings ({cfg_file}); "
+            raise UsageError(f"{out} holds features made with other settings ({cfg_file}); "
                              "use another --out or delete it")
     _write_json(cfg_file, {"fingerprint": settings.fingerprint(), "settings": dataclasses.asdict(settings),
                            "data": str(data)})

@@ -24,8 +24,6 @@ TELEMETRY_FIELDS = {"time": (), "position": (3,), "quaternion": (4,), "accel": (
 
 
 # DataError and the JSON reader live in jtrav/errors.py; `DataError` stays importable from here
-# and `_json` is a compatibility name for the modules that still import it (records, features, probe).
-_json = read_json
 
 
 def _field(d, key, path, kind=None):

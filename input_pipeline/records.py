@@ -155,13 +155,13 @@ def _write_metadata_digest(out: pathlib.Path) -> None:
 def check_metadata_digest(data_dir) -> None:
     """DataError naming the first metadata file that differs from `metadata_digest.json` (a dataset
     written before the digest existed has none: nothing to check)."""
-    from input_pipeline.m2020 import DataError, _json
+    from jtrav.errors import DataError, read_json
 
     data_dir = pathlib.Path(data_dir)
     digest = data_dir / METADATA_DIGEST
     if not digest.is_file():
         return
-    doc = _json(digest, "metadata digest")
+    doc = read_json(digest, "metadata digest")
     if not isinstance(doc, dict):
         raise DataError(f"{digest}: expected a JSON object, got {type(doc).__name__}")
     for name, want in sorted(doc.items()):
@@ -173,11 +173,11 @@ def check_metadata_digest(data_dir) -> None:
 
 def _builder(data_dir: pathlib.Path):
     """The TFDS builder of a features folder; damaged TFDS metadata is a DataError naming the folder's files."""
-    from input_pipeline.m2020 import DataError, _json
+    from jtrav.errors import DataError, read_json
 
     check_metadata_digest(data_dir)
     for name in ("dataset_info.json", "features.json"):  # read first: TFDS's own errors name no file
-        doc = _json(data_dir / name, "TFDS metadata")
+        doc = read_json(data_dir / name, "TFDS metadata")
         if not isinstance(doc, dict):
             raise DataError(f"{data_dir / name}: expected a JSON object, got {type(doc).__name__}")
     try:

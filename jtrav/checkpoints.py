@@ -37,7 +37,7 @@ from orbax.checkpoint.checkpoint_managers import preservation_policy, save_decis
 
 from jtrav import objectives
 from jtrav import train_step as ts
-from jtrav.errors import DataError, read_json
+from jtrav.errors import DataError, MissingFileError, read_json
 
 _log = logging.getLogger(__name__)
 DIGEST_FORMAT = "jtrav-checkpoint-digest"
@@ -200,12 +200,12 @@ def restore_params(workdir, stage, *, template, config):
     parts = objectives.of(config).parts(stage)
     directory = pathlib.Path(workdir).absolute() / "checkpoints" / stage
     if not directory.is_dir():
-        raise FileNotFoundError(f"{directory}: no checkpoint (train the run first)")
+        raise MissingFileError(f"{directory}: no checkpoint (train the run first)")
     mngr = ocp.CheckpointManager(directory, options=ocp.CheckpointManagerOptions(create=False))
     try:
         step = mngr.latest_step()
         if step is None:
-            raise FileNotFoundError(f"{directory}: no checkpoint (train the run first)")
+            raise MissingFileError(f"{directory}: no checkpoint (train the run first)")
         tx, _ = ts.make_optimizer(config[stage], steps=int(config[stage].steps))
         trainable = {k: v for k, v in template.items() if k in parts}
         frozen = {k: v for k, v in template.items() if k not in parts}
@@ -223,7 +223,7 @@ def read_run_json(path) -> dict:
     """run.json of a finished run, with the fields evaluation reads checked (DataError names the file)."""
     path = pathlib.Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"{path}: not a finished training run (no run.json)")
+        raise MissingFileError(f"{path}: not a finished training run (no run.json)")
     run = read_json(path, "run.json")
     if not isinstance(run, dict):
         raise DataError(f"{path}: expected a JSON object, got {type(run).__name__}")
@@ -242,7 +242,7 @@ def read_config_json(path):
 
     path = pathlib.Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"{path}: the run's config is missing")
+        raise MissingFileError(f"{path}: the run's config is missing")
     d = read_json(path, "run config")
     if not isinstance(d, dict):
         raise DataError(f"{path}: expected a JSON object, got {type(d).__name__}")

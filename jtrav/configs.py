@@ -4,7 +4,6 @@
 import ast
 import difflib
 import importlib.util
-import json
 import math
 import pathlib
 
@@ -217,9 +216,3 @@ def check_ranges(config) -> None:
             raise ConfigError(f"--config.{key}={node}: expected a number {want}")
 
 
-def load_config_json(path) -> ml_collections.ConfigDict:
-    """A config saved by a run (config.json); lists stand where tuples were."""
-    path = pathlib.Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: the run's config is missing")
-    return ml_collections.ConfigDict(json.loads(path.read_text()))

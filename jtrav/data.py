@@ -10,7 +10,7 @@ import pathlib
 
 import jax
 
-from jtrav.errors import ConfigError, DataError, read_json
+from jtrav.errors import ConfigError, DataError, MissingFileError, read_json
 from jtrav.fake_data import FakeLoader
 
 
@@ -33,7 +33,7 @@ class Source:
             self.dir = str(dcfg.dir)
             meta_file = pathlib.Path(self.dir) / "metadata.json"
             if not meta_file.is_file():
-                raise FileNotFoundError(f"config.data.dir: {meta_file} not found (make it with "
+                raise MissingFileError(f"config.data.dir: {meta_file} not found (make it with "
                                         f"`python launch.py features`)")
             # from the metadata, not a loader: a dataset to evaluate on may lack some splits
             self.metadata = read_json(meta_file, "features metadata")  # damaged: a DataError naming the file

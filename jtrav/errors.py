@@ -38,6 +38,11 @@ class DataError(ValueError):
     and the field."""
 
 
+class MissingFileError(DataError, FileNotFoundError):
+    """A file a dataset or a run must have is not there (a DataError, exit 1; a FileNotFoundError for
+    library callers that catch that)."""
+
+
 def read_json(path, what="file"):
     """The parsed JSON of `path`; DataError naming the file (and `what` it is) when it is missing,
     unreadable or not valid JSON."""

@@ -47,6 +47,7 @@ from tqdm.auto import tqdm
 from jtrav import metrics as jm
 from jtrav import references as jr
 from jtrav.data import Source, dump_json
+from jtrav.errors import DataError, MissingFileError, UsageError
 from jtrav.models.decoder import sample_features
 
 ROWS = ("track", "neg", "dense")
@@ -396,7 +397,7 @@ def compute_metrics(test, calib, *, slip_threshold, fallback_threshold=None, ecf
     elif fallback_threshold is not None:
         threshold, source = float(fallback_threshold), "run"
     else:
-        raise ValueError("no calib sols to choose the alarm threshold on, and no earlier threshold")
+        raise DataError("no calib sols to choose the alarm threshold on, and no earlier threshold")
     score, unsafe = hazard_labels(test, slip_threshold)
     m = jm.hazard_metrics(score, unsafe, threshold=threshold)
     m["spearman"] = jm.spearman(test["q_track"][:, 1], test["slip"])
@@ -603,7 +604,7 @@ def evaluate_seeds(workdir, seeds: int, data_dir=None, *, progress=True, figures
         # the seeds share their features settings: encode the raw sols once, under seed 0's run
         run_file = pathlib.Path(workdir) / "run.json"
         if not run_file.is_file():
-            raise FileNotFoundError(f"{run_file}: not a finished training run (no run.json)")
+            raise MissingFileError(f"{run_file}: not a finished training run (no run.json)")
         data_dir = features_for_raw(workdir, json.loads(run_file.read_text()), data_dir, progress=progress)
     per = []
     for k in range(int(seeds)):
@@ -669,7 +670,7 @@ def _eval_source(config, run, data_dir):
         dcfg.source, dcfg.dir = "tfds", str(data_dir)
     source = Source(dcfg)
     if source.encoder != run["encoder"] or int(source.dim) != int(run["dim"]):
-        raise ValueError(f"{data_dir}: features made with encoder {source.encoder!r} (D={source.dim}), "
+        raise UsageError(f"{data_dir}: features made with encoder {source.encoder!r} (D={source.dim}), "
                          f"but the run in question was trained on {run['encoder']!r} (D={run['dim']}); "
                          f"make features with the run's encoder (`launch.py features --encoder ...`)")
     return source
@@ -728,11 +729,11 @@ def features_for_raw(workdir, run, data_dir, *, progress=True) -> pathlib.Path:
 
     meta_file = pathlib.Path(run["data_dir"]) / "metadata.json"
     if not meta_file.is_file():
-        raise FileNotFoundError(f"{meta_file}: the run's own features are gone, so their encoder settings "
+        raise MissingFileError(f"{meta_file}: the run's own features are gone, so their encoder settings "
                                 "are unknown; make features of the new sols with `launch.py features`")
     settings = dict(json.loads(meta_file.read_text()).get("settings") or {})
     if not settings.get("encoder"):
-        raise ValueError(f"{meta_file}: field 'settings.encoder' is missing")
+        raise DataError(f"{meta_file}: field 'settings.encoder' is missing")
     out = pathlib.Path(workdir) / "eval_features" / pathlib.Path(str(data_dir)).resolve().name
     kw = {k: settings.pop(k) for k in ("encoder", "weights", "image_size", "split_seed", "seed") if k in settings}
     if kw.get("image_size") is not None:
@@ -764,7 +765,7 @@ def evaluate(workdir, data_dir=None, *, out=None, progress=True, figures=True, p
     splits = source.metadata.get("splits") or {}
     has = lambda s: source.kind == "fake" or bool(splits.get(s))
     if not has(test_split):
-        raise ValueError(f"{source.dir}: no sols in split {test_split!r} to evaluate on")
+        raise UsageError(f"{source.dir}: no sols in split {test_split!r} to evaluate on")
     ecfg = _eval_config(config)
     caps = config.eval.max_sizes.to_dict() if "max_sizes" in config.eval else None
     n_fig = int(config.eval.num_figures) if figures else 0

@@ -19,6 +19,7 @@ import numpy as np
 from flax import nnx
 
 from input_pipeline import geometry
+from jtrav.errors import DataError, MissingFileError
 
 _REPO = pathlib.Path(__file__).resolve().parents[1]
 
@@ -38,14 +39,14 @@ def git_commit(repo=_REPO) -> str:
 def _features_metadata(data_dir) -> dict:
     path = pathlib.Path(data_dir) / "metadata.json"
     if not path.is_file():
-        raise FileNotFoundError(f"{path}: the run's features metadata is missing (run.json field "
+        raise MissingFileError(f"{path}: the run's features metadata is missing (run.json field "
                                 "'data_dir' names the features dataset the run was trained on)")
     try:
         meta = json.loads(path.read_text())
         enc = meta["encoder"]
         name = enc["name"]
     except (json.JSONDecodeError, KeyError, TypeError) as e:
-        raise ValueError(f"{path}: field 'encoder' missing or malformed ({e})") from None
+        raise DataError(f"{path}: field 'encoder' missing or malformed ({e})") from None
     return {"meta": meta, "encoder": enc, "name": name}
 
 

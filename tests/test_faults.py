@@ -348,13 +348,12 @@ def test_train_resumes_from_the_newest_good_checkpoint(ci_run, run, capsys):
     import jax
 
     from jtrav import checkpoints
-    from jtrav.configs import load_config_json
     from jtrav.train import train
 
     steps = _steps(run, "stage1")
     assert len(steps) >= 2, steps
     flip(_largest_state_file(run / "checkpoints" / "stage1" / str(steps[-1])), n=64)
-    config = load_config_json(run / "config.json")
+    config = checkpoints.read_config_json(run / "config.json")
     train(config, run, progress=False)
     out = capsys.readouterr().out
     assert f"stage1 step {steps[-1]}" in out and "skipped" in out, out

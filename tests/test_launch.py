@@ -122,7 +122,7 @@ def test_data_error_and_json_reader_have_one_home(tmp_path):
     from input_pipeline import m2020
     from jtrav import errors
 
-    assert m2020.DataError is errors.DataError and m2020._json is errors.read_json
+    assert m2020.DataError is errors.DataError and not hasattr(m2020, "_json")  # one JSON reader
     (tmp_path / "ok.json").write_text('{"a": 1}')
     (tmp_path / "bad.json").write_text("{")
     assert errors.read_json(tmp_path / "ok.json") == {"a": 1}

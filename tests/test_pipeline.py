@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from input_pipeline import hazards, pipeline, records, shard_reader, splits
+from jtrav.errors import UsageError
 
 GRID, DIM, NF = (3, 4), 8, 5
 
@@ -297,7 +298,7 @@ def test_features_job_end_to_end(ci_world, tmp_path):
     again = features.build_features(world, out, encoder=_BlockMean(), progress=False, log=lines.append)
     assert again["examples"] == meta["examples"] and any("resuming" in ln for ln in lines)
     assert {p.name: p.stat().st_mtime_ns for p in out.glob("jtrav_features-*")} == stamp
-    with pytest.raises(ValueError, match="other settings"):
+    with pytest.raises(UsageError, match="other settings"):  # launch.py: one line, exit 2
         features.build_features(world, out, encoder=_BlockMean(), progress=False, log=lines.append, track_length_m=3.0)
 
 

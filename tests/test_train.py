@@ -27,6 +27,7 @@ import pytest
 from conftest import ROOT
 from jtrav import train as jt
 from jtrav.configs import apply_overrides, load_config
+from jtrav.errors import UsageError
 
 SMOKE = str(ROOT / "experiments" / "smoke.py")
 FAST_XLA = "--xla_backend_optimization_level=0"
@@ -136,16 +137,19 @@ def test_evaluate_refuses_features_of_another_encoder(ci, tmp_path):
     (other / "metadata.json").unlink()
     meta["encoder"]["name"] = "dinov2_vitl14"
     (other / "metadata.json").write_text(json.dumps(meta))
-    with pytest.raises(ValueError, match="dinov2_vitl14.*texture"):
+    with pytest.raises(UsageError, match="dinov2_vitl14.*texture"):
         evaluate(ci["run"], other, progress=False, figures=False)
+    # the job says so in one line (exit 2), as for a wrong flag
+    proc = subprocess.run([sys.executable, "launch.py", "evaluate", "--workdir", str(ci["run"]), "--data", str(other),
+                           "--no-progress", "--no-figures"], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr and "dinov2_vitl14" in proc.stderr, proc.stderr
 
 
 def _restore(run):
-    from jtrav.configs import load_config_json
+    from jtrav.checkpoints import read_config_json, restore_params
     from jtrav.models.traversability import init_params
-    from jtrav.checkpoints import restore_params
 
-    config = load_config_json(run / "config.json")
+    config = read_config_json(run / "config.json")
     meta = json.loads((run / "run.json").read_text())
     _, template = init_params(config.model, feat_dim=meta["dim"], psd_dim=meta["num_freq"])
     return {stage: restore_params(run, stage, template=template, config=config) for stage in ("stage1", "stage2")}

@@ -17,11 +17,10 @@ and trains runs/default/holdout_R; `all` ends with one table row per held-out re
 import argparse
 import json
 import pathlib
-import sys
 import time
 
 from input_pipeline import DEFAULT_ENCODER, DEFAULT_GEOMETRY
-from jtrav.errors import DataError, UsageError
+from jtrav.errors import UsageError
 from jtrav.sim.presets import FEATURES_IMAGE_SIZE, PRESETS
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
@@ -131,52 +130,43 @@ def main(argv: list[str]) -> int:
     from jtrav import evaluate as je
     from jtrav.sim.run import simulate
 
-    try:
-        stamp(f"1/4 simulate the {args.preset!r} world -> {data}")
-        sim = simulate(data, args.preset, args.seed, workers=args.workers, progress=progress)
-        stamp(f"    {sim['simulated']} sols simulated, {sim['reused']} reused")
-        from jtrav.sim.realism import format_split_counts
+    stamp(f"1/4 simulate the {args.preset!r} world -> {data}")
+    sim = simulate(data, args.preset, args.seed, workers=args.workers, progress=progress)
+    stamp(f"    {sim['simulated']} sols simulated, {sim['reused']} reused")
+    from jtrav.sim.realism import format_split_counts
 
-        print(format_split_counts(sim["split_counts"]), flush=True)
-        if args.holdout_region is None:
-            what = args.encoder + ("" if args.geometry == "none" else f" + {args.geometry} stereo geometry channels")
-            stamp(f"2/4 features ({what}) -> {features}")
-            _features(data, features, args, progress)
-            per = _train_and_score(args.config, overrides, features, workdir, args.seeds, stamp, progress)
-            stamp(f"done: {workdir / 'metrics.json'}, figures {workdir / 'hazard_overlays.png'}, "
-                  f"{workdir / 'roc_pr.png'}")
-            print(je.format_table(per[0]))
-            if args.seeds > 1:
-                je.write_seeds(workdir, per)
-            return 0
-        from input_pipeline import m2020
+    print(format_split_counts(sim["split_counts"]), flush=True)
+    if args.holdout_region is None:
+        what = args.encoder + ("" if args.geometry == "none" else f" + {args.geometry} stereo geometry channels")
+        stamp(f"2/4 features ({what}) -> {features}")
+        _features(data, features, args, progress)
+        per = _train_and_score(args.config, overrides, features, workdir, args.seeds, stamp, progress)
+        stamp(f"done: {workdir / 'metrics.json'}, figures {workdir / 'hazard_overlays.png'}, "
+              f"{workdir / 'roc_pr.png'}")
+        print(je.format_table(per[0]))
+        if args.seeds > 1:
+            je.write_seeds(workdir, per)
+        return 0
+    from input_pipeline import m2020
 
-        regions = sorted({s.region for s in m2020.open_dataset(data).sols if s.region})
-        todo = regions if args.holdout_region == "all" else [args.holdout_region]
-        bad = [r for r in todo if r not in regions]
-        if bad:
-            raise UsageError(f"--holdout-region {bad[0]!r}: the world's regions are {regions}")
-        rows = []
-        for region in todo:
-            # the same world, split again: the sols do not depend on their split
-            feats, wd = features.parent / f"{features.name}_holdout_{region}", workdir / f"holdout_{region}"
-            stamp(f"2/4 features with region {region!r} as the test split -> {feats}")
-            _features(data, feats, args, progress, holdout_region=region)
-            per = _train_and_score(args.config, overrides, feats, wd, args.seeds, stamp, progress)
-            if args.seeds > 1:
-                je.write_seeds(wd, per, print_table=False)
-            rows.append(je.holdout_row(region, per[0]))
-        out = workdir / "metrics_holdout.json"
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(je.json_safe(rows), indent=2) + "\n")
-        stamp(f"done: {out}")
-        print(je.format_holdout_table(rows))
-    except (UsageError, DataError):
-        raise  # launch.py's one line, exit 2 / 1
-    except (FileNotFoundError, ValueError) as e:
-        # Until the input checks of input_pipeline/features.py (a features folder made with other
-        # settings) and jtrav/evaluate.py raise UsageError / DataError, they arrive here as
-        # ValueError / FileNotFoundError; this catch goes with them (issue 22).
-        print(f"launch.py default: {' '.join(str(e).split())}", file=sys.stderr)
-        return 2
+    regions = sorted({s.region for s in m2020.open_dataset(data).sols if s.region})
+    todo = regions if args.holdout_region == "all" else [args.holdout_region]
+    bad = [r for r in todo if r not in regions]
+    if bad:
+        raise UsageError(f"--holdout-region {bad[0]!r}: the world's regions are {regions}")
+    rows = []
+    for region in todo:
+        # the same world, split again: the sols do not depend on their split
+        feats, wd = features.parent / f"{features.name}_holdout_{region}", workdir / f"holdout_{region}"
+        stamp(f"2/4 features with region {region!r} as the test split -> {feats}")
+        _features(data, feats, args, progress, holdout_region=region)
+        per = _train_and_score(args.config, overrides, feats, wd, args.seeds, stamp, progress)
+        if args.seeds > 1:
+            je.write_seeds(wd, per, print_table=False)
+        rows.append(je.holdout_row(region, per[0]))
+    out = workdir / "metrics_holdout.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(je.json_safe(rows), indent=2) + "\n")
+    stamp(f"done: {out}")
+    print(je.format_holdout_table(rows))
     return 0

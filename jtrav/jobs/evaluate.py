@@ -1,9 +1,8 @@
 """`python launch.py evaluate`: score a trained run on a features dataset (its own or another)."""
 
 import argparse
-import sys
 
-from jtrav.errors import DataError, UsageError, existing_dir, existing_path
+from jtrav.errors import UsageError, existing_dir, existing_path
 
 
 def parser() -> argparse.ArgumentParser:
@@ -48,19 +47,10 @@ def main(argv: list[str]) -> int:
     existing_dir("--workdir", args.workdir)
     if args.data is not None and args.data != "fake":
         existing_path("--data", args.data)
-    try:
-        if args.seeds:
-            evaluate_seeds(args.workdir, args.seeds, args.data, progress=not args.no_progress,
-                           figures=not args.no_figures)
-        else:
-            evaluate(args.workdir, args.data, out=args.out, progress=not args.no_progress,
-                     figures=not args.no_figures, split=args.split)
-    except (UsageError, DataError):
-        raise  # launch.py's one line, exit 2 / 1
-    except (FileNotFoundError, ValueError) as e:
-        # Until jtrav/evaluate.py's own input checks (another encoder, no test or calib sols, the
-        # run's features gone) raise UsageError / DataError, they arrive here as ValueError /
-        # FileNotFoundError; this catch goes with them (issue 22).
-        print(f"launch.py evaluate: {' '.join(str(e).split())}", file=sys.stderr)
-        return 2
+    if args.seeds:
+        evaluate_seeds(args.workdir, args.seeds, args.data, progress=not args.no_progress,
+                       figures=not args.no_figures)
+    else:
+        evaluate(args.workdir, args.data, out=args.out, progress=not args.no_progress,
+                 figures=not args.no_figures, split=args.split)
     return 0

@@ -49,3 +49,47 @@ def export_random(out, *, with_encoder: bool = True, readout: str = "quantile", 
     side.update(onnx=out.name, trained_rad_per_pixel=rad_per_pixel)
     pathlib.Path(str(out) + ".json").write_text(json.dumps(side, indent=2, sort_keys=True) + "\n")
     return side
+
+
+def geometry_camera():
+    """A left NavCam (rover frame) of RAW_HW pixels: the sim's, binned and cropped."""
+    from jtrav.sim import camera
+
+    left, _ = camera.navcam_pair(bin_factor=24, pitch_deg=28.0, baseline_m=0.4244)
+    return left.cropped(0, 0, RAW_HW[1], RAW_HW[0])
+
+
+def random_geometry_predictor(*, seed: int = 0, camera_model=None):
+    """A random smoke-size model on texture tokens + the geom-v1 channels, trained camera `camera_model`
+    (default `geometry_camera()`), at RAW_HW unless the camera says otherwise."""
+    from experiments.smoke import get_config
+    from input_pipeline import geometry
+    from jtrav.inference import Predictor
+    from jtrav.models.encoders import build_encoder
+    from jtrav.models.traversability import build_model
+
+    config = get_config("fake")
+    enc = build_encoder("texture", image_size=IMAGE_SIZE)
+    model = build_model(config.model, feat_dim=enc.dim + geometry.DIM, psd_dim=16, seed=seed)
+    cam = geometry_camera() if camera_model is None else camera_model
+    return Predictor(model, {"slip_unsafe_threshold": 0.3}, config, enc, trained_left_model=cam,
+                     geometry=geometry.NAME)
+
+
+def export_random_geometry(out, *, rad_per_pixel=None):
+    """`random_geometry_predictor()` exported with its encoder to `out` (image, range, level in); the sidecar."""
+    from jtrav.export import export_predictor
+
+    key = "geometry"
+    if key not in _EXPORTED:
+        folder = pathlib.Path(tempfile.mkdtemp(prefix="jtrav_ship_"))
+        atexit.register(shutil.rmtree, folder, True)
+        src = folder / "g.onnx"
+        export_predictor(random_geometry_predictor(), src, with_encoder=True)
+        _EXPORTED[key] = src
+    src, out = _EXPORTED[key], pathlib.Path(out)
+    shutil.copy(src, out)
+    side = json.loads(pathlib.Path(str(src) + ".json").read_text())
+    side.update(onnx=out.name, trained_rad_per_pixel=rad_per_pixel)
+    pathlib.Path(str(out) + ".json").write_text(json.dumps(side, indent=2, sort_keys=True) + "\n")
+    return side

@@ -108,5 +108,6 @@ def test_geometry_run_takes_the_range_image(ci_world):
     f = jax.jit(lambda p, x, r: pred.hazard_fn(p, x, r, lev, rays))
     ht = np.asarray(f(pred.params, jnp.asarray(img[None], jnp.float32) * scale, jnp.asarray(rng_img[None])))[0]
     np.testing.assert_allclose(ht, haz, rtol=1e-4, atol=1e-5)
-    with pytest.raises(ValueError, match="range image as a second input"):
-        export_predictor(pred, "/nonexistent/x.onnx", with_encoder=True)
+    # its export takes the range too (tests/test_export.py), of the training camera's frames only
+    with pytest.raises(ValueError, match="frames of the training camera"):
+        export_predictor(pred, "/nonexistent/x.onnx", with_encoder=True, input_hw=(img.shape[0] + 2, img.shape[1]))

@@ -14,7 +14,9 @@ def parser() -> argparse.ArgumentParser:
                     "JSON sidecar OUT.json (input contract, encoder, normalisation, commit, training "
                     "angular resolution, metrics, measured onnxruntime-vs-JAX parity). Without "
                     "--with-encoder the model takes the encoder's patch features; with it, raw NavCam "
-                    "images (what `launch.py serve` and `launch.py infer` need).")
+                    "images (what `launch.py serve` and `launch.py infer` need). A run trained on stereo "
+                    "geometry channels (texture-bank-v1+geom-v1) also takes each frame's stereo range "
+                    "(metres, NaN or <= 0: none) and its level rotation (docs/shipping.md).")
     p.add_argument("--workdir", required=True, help="a finished training run (launch.py train)")
     p.add_argument("--out", required=True, help="the .onnx file to write")
     p.add_argument("--with-encoder", action="store_true",
@@ -43,7 +45,9 @@ def main(argv: list[str]) -> int:
         return 2
     par = side["parity"]
     real = "no real frames" if par["real"] is None else f"{par['real']:.2e} on {par['real_frames']} real frames"
-    print(f"export: {args.out} ({side['input']['name']} {side['input']['shape']} -> hazard "
+    ins = ", ".join(f"{i['name']} {i['shape']}" + (" (optional)" if i.get("optional") else "")
+                    for i in side.get("inputs", [side["input"]]))
+    print(f"export: {args.out} ({ins} -> hazard "
           f"{side['output']['shape']}), encoder {side['encoder']}; onnxruntime vs JAX max abs "
           f"{par['random']:.2e} on random inputs, {real}")
     print(f"export: sidecar {args.out}.json: " + json.dumps({k: side[k] for k in ("input_hw", "grid", "objective",

@@ -1,7 +1,9 @@
 """The hazard server (jtrav/serve, docs/protocol.md): 8 concurrent clients x 50 requests mixed with
 malformed ones, each good answer equal to the model called directly and each bad one rejected with
 its status; bounded frames, connections and queue; idle and frame timeouts; SIGTERM finishing the
-request in flight (in a subprocess); a features-only model refused; the JAX backend."""
+request in flight (in a subprocess); a features-only model refused; the JAX backend. Protocol v2: a
+model on stereo geometry channels answered from the range plane and attitude of the request (Python
+and C clients), v1 requests to it refused with NEEDS_RANGE, v1 replies to v1 requests."""
 
 import json
 import os
@@ -18,7 +20,7 @@ import pytest
 from conftest import ROOT
 from jtrav.serve import protocol as P
 from jtrav.serve.client import Client, ServerError
-from ship_helpers import RAW_HW, export_random
+from ship_helpers import RAW_HW, export_random, export_random_geometry
 
 IDLE_S, FRAME_S, MAX_CONN = 3.0, 1.0, 20  # each client thread holds up to two connections
 
@@ -349,7 +351,7 @@ def test_jax_backend_answers_as_the_predictor(ci_run):
     assert json.loads(json.dumps(backend.describe()))["backend"] == "jax"
 
 
-def test_a_c_client_written_from_the_protocol_doc_gets_the_same_hazard(server, backend, tmp_path):
+def _c_client(tmp_path):
     import shutil
 
     cc = shutil.which("cc") or shutil.which("gcc")
@@ -358,6 +360,11 @@ def test_a_c_client_written_from_the_protocol_doc_gets_the_same_hazard(server, b
     exe = tmp_path / "hazard_client"
     subprocess.run([cc, "-O2", "-std=c99", "-D_POSIX_C_SOURCE=200112L", "-o", str(exe),
                     str(ROOT / "jtrav" / "serve" / "c_client" / "hazard_client.c")], check=True, timeout=120)
+    return exe
+
+
+def test_a_c_client_written_from_the_protocol_doc_gets_the_same_hazard(server, backend, tmp_path):
+    exe = _c_client(tmp_path)
     img = np.random.default_rng(11).integers(0, 256, RAW_HW, dtype=np.uint8)
     (tmp_path / "frame.u8").write_bytes(img.tobytes())
     host, port = server.address
@@ -369,3 +376,160 @@ def test_a_c_client_written_from_the_protocol_doc_gets_the_same_hazard(server, b
     args[3] = str(RAW_HW[1] - 1)  # a frame of the wrong size: status 5 and the server's message
     r = subprocess.run(args, capture_output=True, text=True, timeout=60)
     assert r.returncode == 3 and "status 5" in r.stderr and "the model takes" in r.stderr
+
+
+# ------------------------------------------------------------------ protocol v2: the range plane
+@pytest.fixture(scope="module")
+def geom_backend(tmp_path_factory):
+    from jtrav.serve.backends import OnnxBackend
+
+    out = tmp_path_factory.mktemp("serve_geom") / "geom.onnx"
+    export_random_geometry(out)
+    return OnnxBackend(out, threads=1)
+
+
+@pytest.fixture(scope="module")
+def geom_server(geom_backend):
+    from jtrav.serve.server import HazardServer
+
+    srv = HazardServer(geom_backend, port=0, idle_timeout=IDLE_S, frame_timeout=FRAME_S)
+    t = threading.Thread(target=srv.serve_forever, daemon=True)
+    t.start()
+    yield srv
+    srv.shutdown()
+    t.join(timeout=30)
+    assert not t.is_alive()
+
+
+def _range_and_attitude(seed):
+    from jtrav import export
+    from jtrav.deploy import frames
+
+    rng = np.random.default_rng(seed)
+    q = frames.euler_to_quat(*np.deg2rad(rng.uniform(-6, 6, 2)), float(rng.uniform(-3, 3)))
+    return export.random_range(rng, 1, RAW_HW)[0], np.asarray(q, np.float64)
+
+
+def test_v2_request_with_range_and_attitude_to_a_geometry_model(geom_server, geom_backend):
+    rng = np.random.default_rng(21)
+    with Client(*geom_server.address, timeout=30) as c:
+        for k, dtype in enumerate((np.uint8, np.uint16, np.uint8)):
+            img = _image(rng, dtype)
+            r, q = _range_and_attitude(k)
+            got = c.infer(img, range_HxW=r, quaternion=q)
+            ref = geom_backend(P.to_unit_float(img)[None], r[None], np.asarray(q, np.float32)[None])[0]
+            np.testing.assert_array_equal(got, ref.astype(np.float16).astype(np.float32))
+        # the range and the attitude both reach the model (attitude left out: level)
+        level = c.infer(img, range_HxW=r)
+        none = c.infer(img, range_HxW=np.full_like(r, np.nan), quaternion=q)
+        assert np.abs(level - got).max() > 0 and np.abs(none - got).max() > 1e-3
+    # the reply to a v2 request is version 2
+    s = _raw(geom_server)
+    s.sendall(P.encode_request(img, request_id=5, range_HxW=r, quaternion=q))
+    rep, payload, msg = _read_reply(s)
+    assert rep.status == P.Status.OK and rep.version == 2 and rep.request_id == 5 and msg == ""
+    s.close()
+
+
+def test_v1_request_to_a_geometry_model_is_answered_needs_range_and_goes_on(geom_server, geom_backend):
+    img = _image(np.random.default_rng(2))
+    s = _raw(geom_server)
+    s.sendall(P.encode_request(img, request_id=31))
+    rep, payload, msg = _read_reply(s)
+    assert rep.status == P.Status.NEEDS_RANGE == 12 and rep.version == 1 and rep.request_id == 31
+    assert payload == b"" and "stereo geometry channels" in msg and "version 2" in msg
+    # a v2 request with the attitude but no range plane: the same answer
+    s.sendall(P.encode_request(img, request_id=32, quaternion=(1.0, 0, 0, 0)))
+    rep, _, msg = _read_reply(s)
+    assert rep.status == P.Status.NEEDS_RANGE and rep.version == 2 and "range" in msg
+    # the connection goes on: a good v2 frame on it is answered
+    r, q = _range_and_attitude(3)
+    s.sendall(P.encode_request(img, request_id=33, range_HxW=r, quaternion=q))
+    rep, payload, _ = _read_reply(s)
+    assert rep.status == P.Status.OK and rep.request_id == 33
+    ref = geom_backend(P.to_unit_float(img)[None], r[None], np.asarray(q, np.float32)[None])[0]
+    np.testing.assert_array_equal(P.decode_hazard(rep, payload), ref.astype(np.float16).astype(np.float32))
+    s.close()
+    with Client(*geom_server.address, timeout=30) as c, pytest.raises(ServerError, match="NEEDS_RANGE"):
+        c.infer(img)
+
+
+def _ext(**kw):
+    h, w = RAW_HW
+    f = dict(range_type=1, attitude=0, reserved=0, range_bytes=4 * w * h, qw=1.0, qx=0.0, qy=0.0, qz=0.0)
+    f.update(kw)
+    return P.REQUEST_EXT.pack(*f.values())
+
+
+def test_malformed_v2_requests(geom_server):
+    h, w = RAW_HW
+    img = _image(np.random.default_rng(4)).tobytes()
+    rng_plane = np.full(RAW_HW, 5.0, np.float32).tobytes()
+    cases = {  # extension -> status, closes
+        "range_bytes_mismatch": (_ext(range_bytes=4 * w * h - 4), rng_plane[:-4], P.Status.BAD_PAYLOAD, True),
+        "range_too_large": (_ext(range_bytes=1 << 30), b"", P.Status.TOO_LARGE, True),
+        "unknown_range_type": (_ext(range_type=7), rng_plane, P.Status.BAD_RANGE, False),
+        "not_a_rotation": (_ext(attitude=1, qw=2.0), rng_plane, P.Status.BAD_RANGE, False),
+    }
+    for name, (ext, plane, status, closes) in cases.items():
+        s = _raw(geom_server)
+        s.sendall(_header(version=2) + ext + img + plane)
+        rep, _, msg = _read_reply(s)
+        assert rep.status == status and rep.version == 2 and msg, (name, rep, msg)
+        if closes:
+            assert _closed(s), name
+        else:
+            r, q = _range_and_attitude(1)
+            s.sendall(P.encode_request(_image(np.random.default_rng(0)), request_id=9, range_HxW=r, quaternion=q))
+            rep2, _, _ = _read_reply(s)
+            assert rep2.status == P.Status.OK and rep2.request_id == 9, name
+        s.close()
+
+
+def test_v2_with_range_to_a_plain_model_is_answered_and_v1_replies_stay_v1(server, backend):
+    img = _image(np.random.default_rng(6))
+    r, q = _range_and_attitude(6)
+    s = _raw(server)
+    s.sendall(P.encode_request(img, request_id=1))
+    rep1, pay1, _ = _read_reply(s)
+    assert rep1.status == P.Status.OK and rep1.version == 1
+    assert len(P.encode_request(img, request_id=1)) == 24 + img.size   # a v1 request is as it was
+    s.sendall(P.encode_request(img, request_id=2, range_HxW=r, quaternion=q))
+    rep2, pay2, _ = _read_reply(s)
+    assert rep2.status == P.Status.OK and rep2.version == 2 and pay2 == pay1   # the range is read and ignored
+    s.close()
+
+
+def test_v2_request_bytes_are_the_documented_layout():
+    img = np.arange(6, dtype=np.uint8).reshape(2, 3)
+    rng = np.array([[1.0, 2.0, np.nan], [0.0, 4.5, 8.0]], np.float32)
+    data = P.encode_request(img, request_id=0x01020304, range_HxW=rng, quaternion=(1.0, 0.0, 0.0, 0.0))
+    head = bytes.fromhex("4a545251" "0200" "01" "01" "04030201" "03000000" "02000000" "06000000")
+    ext = bytes.fromhex("01" "01" "0000" "18000000" "0000803f" "00000000" "00000000" "00000000")
+    assert data[:48] == head + ext and data[48:54] == bytes(range(6))
+    assert data[54:] == rng.astype("<f4").tobytes() and len(data) == 48 + 6 + 24
+    doc = (ROOT / "docs" / "protocol.md").read_text()
+    assert " ".join(f"{b:02x}" for b in head) in doc and " ".join(f"{b:02x}" for b in ext) in doc
+    assert " ".join(f"{b:02x}" for b in data[54:]) in doc
+
+
+def test_the_c_client_sends_v2_with_a_range_file(geom_server, geom_backend, tmp_path):
+    exe = _c_client(tmp_path)
+    img = np.random.default_rng(12).integers(0, 256, RAW_HW, dtype=np.uint8)
+    r, q = _range_and_attitude(12)
+    (tmp_path / "frame.u8").write_bytes(img.tobytes())
+    (tmp_path / "range.f32").write_bytes(r.astype("<f4").tobytes())
+    host, port = geom_server.address
+    base = [str(exe), host, str(port), str(RAW_HW[1]), str(RAW_HW[0]), str(tmp_path / "frame.u8"),
+            str(tmp_path / "hazard.f16")]
+    qs = [repr(float(v)) for v in np.asarray(q, np.float32)]
+    subprocess.run(base + [str(tmp_path / "range.f32"), *qs], check=True, timeout=60)
+    got = np.frombuffer((tmp_path / "hazard.f16").read_bytes(), "<f2").reshape(RAW_HW)
+    ref = geom_backend(P.to_unit_float(img)[None], r[None], np.asarray(q, np.float32).astype(np.float64)[None])[0]
+    np.testing.assert_array_equal(got, ref.astype(np.float16))
+    subprocess.run(base + [str(tmp_path / "range.f32")], check=True, timeout=60)   # no attitude: level
+    got_level = np.frombuffer((tmp_path / "hazard.f16").read_bytes(), "<f2").reshape(RAW_HW)
+    np.testing.assert_array_equal(got_level, geom_backend(P.to_unit_float(img)[None], r[None])[0].astype(np.float16))
+    # the v1 path to this model: status 12 and the server's message
+    rv1 = subprocess.run(base, capture_output=True, text=True, timeout=60)
+    assert rv1.returncode == 3 and "status 12" in rv1.stderr and "stereo range" in rv1.stderr

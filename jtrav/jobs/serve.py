@@ -11,7 +11,8 @@ def parser() -> argparse.ArgumentParser:
         prog="python launch.py serve",
         description="Serves per-pixel hazard images over TCP to flight software: each request is one grey "
                     "NavCam frame (uint8 or 12-bit uint16) of the model's size, each reply its hazard "
-                    "(float16 or uint8). Runs an exported model (launch.py export --with-encoder) with "
+                    "(float16 or uint8); protocol v2 adds the frame's stereo range and attitude, which a model "
+                    "on stereo geometry channels needs. Runs an exported model (launch.py export --with-encoder) with "
                     "onnxruntime, or a training run with JAX (--backend jax). SIGTERM or Ctrl-C answers "
                     "the requests in flight, then stops.")
     p.add_argument("--model", default=None, help="an .onnx exported with --with-encoder (onnxruntime backend)")
@@ -72,7 +73,8 @@ def main(argv: list[str]) -> int:
     d = backend.describe()
     host, port = server.address
     print(f"serve: listening on {host}:{port} ({d['backend']}, encoder {d['encoder']}, frames "
-          f"{d['input_hw'][1]} x {d['input_hw'][0]} W x H, max {server.max_connections} connections)", flush=True)
+          f"{d['input_hw'][1]} x {d['input_hw'][0]} W x H, max {server.max_connections} connections"
+          + (", needs each frame's stereo range: protocol v2" if server.needs_range else "") + ")", flush=True)
     server.serve_forever()
     s = server.stats
     print(f"serve: stopped; {s['ok']} answered, {s['rejected']} rejected, {s['busy']} busy, "

@@ -2,6 +2,8 @@
 
     with Client("127.0.0.1", 5555, timeout=30) as c:
         hazard_HxW = c.infer(image_HxW_uint8_or_uint16)   # float32, high = hazardous
+        # a model on stereo geometry channels: protocol v2 with the frame's range and attitude
+        hazard_HxW = c.infer(image, range_HxW=range_m, quaternion=(w, x, y, z))
 """
 
 from __future__ import annotations
@@ -60,8 +62,12 @@ class Client:
             got += k
         return bytes(buf)
 
-    def infer(self, image_HxW, *, reply: str = "float16") -> np.ndarray:
+    def infer(self, image_HxW, *, reply: str = "float16", range_HxW=None, quaternion=None) -> np.ndarray:
         """Hazard (float32, H x W) of one grey image: uint8, or uint16 holding 12-bit values.
+
+        `range_HxW` (stereo range in metres, NaN or <= 0 where there is none) and `quaternion` (the
+        rover's attitude w, x, y, z): sent as a version-2 request, which a model trained on stereo
+        geometry channels needs; without them the request is version 1.
 
         `reply`: 'float16' (the hazard) or 'uint8' (scaled by the server: coarser, half the bytes).
         Raises ServerError when the server refuses the image, ConnectionError / OSError when the
@@ -71,7 +77,8 @@ class Client:
             raise ValueError(f"reply must be 'float16' or 'uint8', got {reply!r}")
         rid = self._next_id
         self._next_id = (self._next_id + 1) & 0xFFFFFFFF or 1
-        data = P.encode_request(image_HxW, request_id=rid, reply_format=fmt)
+        data = P.encode_request(image_HxW, request_id=rid, reply_format=fmt, range_HxW=range_HxW,
+                                quaternion=quaternion)
         try:
             sock = self._connect()
             sock.sendall(data)

@@ -4,7 +4,7 @@ Bounds (all configurable): at most `max_connections` connections (one more is an
 closed); each connection has at most one request in flight, so the queue never holds more than
 `max_connections` frames and memory stays under about max_connections x (max_frame_bytes + the
 float32 image and hazard); a frame over `max_frame_bytes` is refused from its header, before any
-of it is read. A connection idle for `idle_timeout` s is closed; a frame whose bytes do not all
+of it is read (a v2 range plane over twice that, too). A connection idle for `idle_timeout` s is closed; a frame whose bytes do not all
 arrive within `frame_timeout` s of its first byte gets TIMEOUT and the connection is closed.
 `shutdown()` (SIGTERM in `launch.py serve`) stops accepting, lets every connection finish the
 request it is receiving or waiting on, answers it, closes, and returns from `serve_forever`.
@@ -36,6 +36,8 @@ class _Timeout(Exception):
 @dataclasses.dataclass
 class _Job:
     image: np.ndarray  # H x W float32 in [0, 1]
+    range: np.ndarray | None = None        # H x W float32 metres (protocol v2), for a model that reads it
+    quaternion: np.ndarray | None = None   # the rover's attitude (w, x, y, z); None: level
     done: threading.Event = dataclasses.field(default_factory=threading.Event)
     hazard: np.ndarray | None = None
     error: str | None = None
@@ -47,6 +49,7 @@ class HazardServer:
                  max_batch: int = 4, uint8_scale: float = 1.0, log=print):
         self.backend, self.log = backend, log
         self.input_hw = tuple(backend.input_hw)
+        self.needs_range = bool(getattr(backend, "needs_range", False))
         self.max_frame_bytes = int(max_frame_bytes or self.input_hw[0] * self.input_hw[1] * 2)
         self.max_connections, self.max_batch = int(max_connections), int(max_batch)
         self.idle_timeout, self.frame_timeout = float(idle_timeout), float(frame_timeout)
@@ -118,7 +121,12 @@ class HazardServer:
                 except queue.Empty:
                     break
             try:
-                hazard = self.backend(np.stack([j.image for j in jobs]))
+                images = np.stack([j.image for j in jobs])
+                if self.needs_range:
+                    q = np.stack([np.array([1.0, 0, 0, 0]) if j.quaternion is None else j.quaternion for j in jobs])
+                    hazard = self.backend(images, np.stack([j.range for j in jobs]), q)
+                else:
+                    hazard = self.backend(images)
                 for j, h in zip(jobs, hazard):
                     j.hazard = np.asarray(h, np.float32)
             except Exception as e:  # a model failure answers INTERNAL; the server goes on
@@ -187,40 +195,50 @@ class HazardServer:
                 deadline = time.monotonic() + self.frame_timeout
                 req = P.parse_request(head)
                 rid = req.request_id
+                ext, ver = P.NO_EXTENSION, P.VERSION
+                if req.magic == P.REQUEST_MAGIC and req.version == P.VERSION_RANGE:
+                    tail = bytearray(P.REQUEST_EXT.size)   # the v2 extension, part of the header
+                    self._recv_into(conn, memoryview(tail), deadline)
+                    ext, ver = P.parse_extension(bytes(tail)), P.VERSION_RANGE
                 try:
-                    P.check_header(req, max_frame_bytes=self.max_frame_bytes, model_hw=self.input_hw)
+                    P.check_header(req, max_frame_bytes=self.max_frame_bytes, model_hw=self.input_hw, ext=ext,
+                                   needs_range=self.needs_range)
                 except P.ProtocolError as e:
                     self._count("rejected")
-                    conn.sendall(P.reply_bytes(status=e.status, request_id=rid, message=e.message))
+                    conn.sendall(P.reply_bytes(status=e.status, request_id=rid, message=e.message, version=ver))
                     if not P.skippable(e.status):
                         return
-                    self._skip(conn, req.payload_bytes, deadline)
+                    self._skip(conn, P.extra_bytes(req, ext), deadline)
                     continue
                 payload = bytearray(req.payload_bytes)
                 self._recv_into(conn, memoryview(payload), deadline)
+                rng_data = bytearray(ext.range_bytes)
+                self._recv_into(conn, memoryview(rng_data), deadline)
                 try:
                     img = P.decode_pixels(req, payload)
                 except P.ProtocolError as e:
                     self._count("rejected")
-                    conn.sendall(P.reply_bytes(status=e.status, request_id=rid, message=e.message))
+                    conn.sendall(P.reply_bytes(status=e.status, request_id=rid, message=e.message, version=ver))
                     continue
-                job = _Job(P.to_unit_float(img))
+                job = _Job(P.to_unit_float(img), P.decode_range(req, ext, rng_data), ext.quaternion)
                 try:
                     self._queue.put_nowait(job)
                 except queue.Full:
                     self._count("busy")
-                    conn.sendall(P.reply_bytes(status=P.Status.BUSY, request_id=rid, message="queue full"))
+                    conn.sendall(P.reply_bytes(status=P.Status.BUSY, request_id=rid, message="queue full",
+                                               version=ver))
                     return
                 job.done.wait()
                 if job.error is not None:
                     self._count("rejected")
-                    conn.sendall(P.reply_bytes(status=P.Status.INTERNAL, request_id=rid, message=job.error))
+                    conn.sendall(P.reply_bytes(status=P.Status.INTERNAL, request_id=rid, message=job.error,
+                                               version=ver))
                     continue
                 scale = 1.0 if req.reply_format == P.ReplyFormat.FLOAT16 else self.uint8_scale
                 body = P.encode_hazard(job.hazard, req.reply_format, scale=scale)
                 conn.settimeout(self.frame_timeout)
                 conn.sendall(P.reply_bytes(status=P.Status.OK, request_id=rid, reply_format=req.reply_format,
-                                           hw=job.hazard.shape, payload=body, scale=scale))
+                                           hw=job.hazard.shape, payload=body, scale=scale, version=ver))
                 self._count("ok")
         except _Timeout:
             self._count("timeouts")

@@ -2,11 +2,15 @@
  * C99). It sends one 8-bit grey frame and writes the float16 hazard it gets back.
  *
  *   cc -O2 -o hazard_client hazard_client.c
- *   ./hazard_client HOST PORT WIDTH HEIGHT frame.u8 hazard.f16
+ *   ./hazard_client HOST PORT WIDTH HEIGHT frame.u8 hazard.f16                       (version 1)
+ *   ./hazard_client HOST PORT WIDTH HEIGHT frame.u8 hazard.f16 range.f32 [QW QX QY QZ] (version 2)
  *
  * frame.u8 holds WIDTH x HEIGHT bytes, row by row; hazard.f16 receives WIDTH x HEIGHT IEEE halves,
- * little-endian, in the same order. Exit status 0 on OK, 3 when the server answers with an error
- * (its status and message are printed), 1 on any other failure.
+ * little-endian, in the same order. range.f32 (for a model trained on stereo geometry channels)
+ * holds WIDTH x HEIGHT little-endian IEEE floats, the stereo range in metres (NaN or <= 0: none);
+ * QW QX QY QZ the rover's attitude quaternion (without it the rover is taken as level). Exit status
+ * 0 on OK, 3 when the server answers with an error (its status and message are printed), 1 on any
+ * other failure.
  */
 #include <arpa/inet.h>
 #include <netdb.h>
@@ -41,20 +45,38 @@ static int recv_all(int fd, uint8_t *buf, size_t n) {
     return 0;
 }
 
+static void put_f32(uint8_t *p, float v) { uint32_t u; memcpy(&u, &v, 4); put_u32(p, u); }
+
 int main(int argc, char **argv) {
-    if (argc != 7) {
-        fprintf(stderr, "usage: %s HOST PORT WIDTH HEIGHT frame.u8 hazard.f16\n", argv[0]);
+    if (argc != 7 && argc != 8 && argc != 12) {
+        fprintf(stderr, "usage: %s HOST PORT WIDTH HEIGHT frame.u8 hazard.f16 [range.f32 [QW QX QY QZ]]\n", argv[0]);
         return 1;
     }
     uint32_t w = (uint32_t)strtoul(argv[3], NULL, 10), h = (uint32_t)strtoul(argv[4], NULL, 10);
     size_t n = (size_t)w * h;
-    uint8_t *frame = malloc(24 + n);
+    int v2 = argc > 7;                           /* a range plane: version 2, 24 more header bytes */
+    size_t head = v2 ? 48 : 24, range_bytes = v2 ? 4 * n : 0;
+    uint8_t *frame = malloc(head + n + range_bytes);
     FILE *f = fopen(argv[5], "rb");
-    if (!frame || !f || fread(frame + 24, 1, n, f) != n) { fprintf(stderr, "cannot read %s\n", argv[5]); return 1; }
+    if (!frame || !f || fread(frame + head, 1, n, f) != n) { fprintf(stderr, "cannot read %s\n", argv[5]); return 1; }
     fclose(f);
+    if (v2) {   /* the range file is already little-endian float32, row by row: it follows the pixels as is */
+        FILE *r = fopen(argv[7], "rb");
+        if (!r || fread(frame + head + n, 1, range_bytes, r) != range_bytes) {
+            fprintf(stderr, "cannot read %s\n", argv[7]); return 1;
+        }
+        fclose(r);
+        frame[24] = 1;                             /* range_type: float32 metres */
+        frame[25] = argc == 12;                    /* attitude: the quaternion below is given */
+        put_u16(frame + 26, 0);                    /* reserved */
+        put_u32(frame + 28, (uint32_t)range_bytes);
+        float q[4] = {1.0f, 0.0f, 0.0f, 0.0f};     /* w, x, y, z */
+        for (int i = 0; argc == 12 && i < 4; i++) q[i] = strtof(argv[8 + i], NULL);
+        for (int i = 0; i < 4; i++) put_f32(frame + 32 + 4 * i, q[i]);
+    }
 
     memcpy(frame, "JTRQ", 4);          /* magic */
-    put_u16(frame + 4, 1);             /* version */
+    put_u16(frame + 4, v2 ? 2 : 1);    /* version */
     frame[6] = 1;                      /* pixel_type: uint8 */
     frame[7] = 1;                      /* reply_format: float16 */
     put_u32(frame + 8, 12345);         /* request_id */
@@ -68,7 +90,7 @@ int main(int argc, char **argv) {
     int fd = socket(ai->ai_family, ai->ai_socktype, ai->ai_protocol);
     if (fd < 0 || connect(fd, ai->ai_addr, ai->ai_addrlen) != 0) { perror("connect"); return 1; }
     freeaddrinfo(ai);
-    if (send_all(fd, frame, 24 + n) != 0) { perror("send"); return 1; }
+    if (send_all(fd, frame, head + n + range_bytes) != 0) { perror("send"); return 1; }
 
     uint8_t rep[32];
     if (recv_all(fd, rep, 32) != 0 || memcmp(rep, "JTRP", 4) != 0) { fprintf(stderr, "bad reply\n"); return 1; }

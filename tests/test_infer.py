@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from conftest import NAVCAM_LABEL, ROOT
-from ship_helpers import RAW_HW, export_random
+from ship_helpers import RAW_HW, export_random, export_random_geometry
 
 NAVCAM_RAD = 3.3335e-4  # the label's model at its image centre (checked below)
 
@@ -128,3 +128,109 @@ def test_a_model_without_training_resolution_is_refused(tmp_path, model):
     _product(tmp_path / "pds")
     with pytest.raises(ValueError, match="trained_rad_per_pixel.*--rad-per-pixel"):
         infer(out, tmp_path / "pds", tmp_path / "out", log=lambda *_: None)
+
+
+# ------------------------------------------------------------------ a model on stereo geometry channels
+@pytest.fixture(scope="module")
+def geom_model(tmp_path_factory):
+    out = tmp_path_factory.mktemp("infer_geom") / "geom.onnx"
+    export_random_geometry(out, rad_per_pixel=4 * NAVCAM_RAD)
+    return out
+
+
+SHIFT_PX = 128   # the right image is the left one moved 128 px left: ~10 m of range after resampling
+
+
+def _stereo_pair(folder):
+    """The fixture label, its image a random texture, and a right-eye partner NRF_... beside it: the
+    same label with its camera moved to the right NavCam (0.4244 m baseline) and an image the left
+    one shifted by SHIFT_PX (a constant disparity)."""
+    import re
+
+    from jtrav.deploy.cahvore import CameraModel
+    from jtrav.realdata import pds
+
+    folder.mkdir(parents=True, exist_ok=True)
+    lay = pds.array_layout(NAVCAM_LABEL)
+    bands, h, w = lay["shape"]
+    rng = np.random.default_rng(0)
+    tex = rng.integers(0, 256, (h // 8 + 1, w // 8 + 1), dtype=np.uint8).repeat(8, 0).repeat(8, 1)[:h, :w]
+    left = np.broadcast_to(tex, (bands, h, w))
+    right = np.broadcast_to(np.roll(tex, -SHIFT_PX, axis=1), (bands, h, w))
+    text = NAVCAM_LABEL.read_text()
+    shutil.copy(NAVCAM_LABEL, folder / NAVCAM_LABEL.name)
+    (folder / lay["file_name"]).write_bytes(b"\0" * lay["offset"] + left.tobytes())
+    c = CameraModel.from_pds4_label(NAVCAM_LABEL).stereo_partner(0.4244).C
+    start, end = text.index("<geom:Vector_Center>"), text.index("</geom:Vector_Center>")
+    centre = text[start:end]
+    for axis, v in zip("xyz", c):
+        centre = re.sub(rf"(<geom:{axis}_position unit=\"m\">)[^<]*", rf"\g<1>{v:.6f}", centre)
+    rname = "R" + lay["file_name"]
+    rtext = (text[:start] + centre + text[end:]).replace(f">{lay['file_name']}<", f">{rname}<")
+    rlabel = folder / ("NRF" + NAVCAM_LABEL.name[3:])
+    rlabel.write_text(rtext)
+    (folder / rname).write_bytes(b"\0" * lay["offset"] + right.tobytes())
+    return folder / NAVCAM_LABEL.name, rlabel
+
+
+def test_infer_a_geometry_model_takes_the_range_from_the_stereo_partner(tmp_path, geom_model):
+    from jtrav.deploy.cahvore import CameraModel
+    from jtrav.jobs.infer import hazard_of, infer, stereo_of
+    from jtrav.realdata import pds
+    from jtrav.serve.backends import OnnxBackend
+
+    llabel, rlabel = _stereo_pair(tmp_path / "pds")
+    assert CameraModel.from_pds4_label(rlabel).C[1] != CameraModel.from_pds4_label(llabel).C[1]
+    lines = []
+    summary = infer(geom_model, tmp_path / "pds", tmp_path / "out", log=lines.append)
+    row, = summary["products"]            # the right-eye product is the partner, not scored
+    assert row["label"] == str(llabel) and row["stereo"]["partner"] == str(rlabel)
+    assert row["stereo"]["range_valid"] > 0.3 and row["stereo"]["attitude"] == "label pose"
+    assert "stereo from NRF_" in lines[0]
+    haz = np.load(tmp_path / "out" / f"{row['product_id']}_hazard.npy")
+    assert haz.shape == (976, 1296) and np.all(np.isfinite(haz))
+    # the first window is the model's answer on the resampled image's corner with that corner's own
+    # range and the rays of the resampled left camera cropped to it
+    from input_pipeline import geometry
+    from jtrav.realdata import geometry as rgeom
+
+    left, right = pds.read_product(llabel), pds.read_product(rlabel)
+    rng_small, lm = stereo_of(left, right, row["factor"])
+    valid = rng_small[np.isfinite(rng_small)]
+    assert 6.0 < np.median(valid) < 16.0, np.median(valid)   # f b / d of the shift
+    small = rgeom.resample_to(left.image, factor=row["factor"])
+    backend = OnnxBackend(geom_model)
+    side = backend.sidecar
+    rays = geometry.rays(lm.cropped(0, 0, RAW_HW[1], RAW_HW[0]), RAW_HW, tuple(side["grid"]))
+    q = left.pose.quaternion[None]
+    direct = backend(small[None, :RAW_HW[0], :RAW_HW[1]], rng_small[None, :RAW_HW[0], :RAW_HW[1]], q, rays=rays)[0]
+    stitched, _ = hazard_of(small, backend, RAW_HW, range_HxW=rng_small, run_window=lambda y, x, t, r: (
+        backend(t[None], r[None], q, rays=geometry.rays(lm.cropped(x, y, RAW_HW[1], RAW_HW[0]), RAW_HW,
+                                                        tuple(side["grid"])))[0]))
+    np.testing.assert_allclose(stitched[:RAW_HW[0] // 2, :RAW_HW[1] // 2],
+                               direct[:RAW_HW[0] // 2, :RAW_HW[1] // 2], atol=1e-6)
+    import cv2
+
+    np.testing.assert_allclose(haz, cv2.resize(stitched, (1296, 976), interpolation=cv2.INTER_LINEAR), atol=1e-5)
+    # the range and the window's rays matter: on a window in the middle, with range on most pixels, the
+    # training camera's rays or no stereo give another hazard
+    y0, x0 = small.shape[0] // 2, small.shape[1] // 2
+    tile, rtile = (a[None, y0:y0 + RAW_HW[0], x0:x0 + RAW_HW[1]] for a in (small, rng_small))
+    assert np.isfinite(rtile).mean() > 0.5
+    rays0 = geometry.rays(lm.cropped(x0, y0, RAW_HW[1], RAW_HW[0]), RAW_HW, tuple(side["grid"]))
+    mid = backend(tile, rtile, q, rays=rays0)[0]
+    no_stereo = backend(tile, np.full_like(rtile, np.nan), q, rays=rays0)[0]
+    trained_rays = backend(tile, rtile, q)[0]
+    assert np.abs(no_stereo - mid).max() > 1e-3 and np.abs(trained_rays - mid).max() > 1e-5
+
+
+def test_infer_refuses_a_geometry_model_without_the_stereo_partner(tmp_path, geom_model):
+    _product(tmp_path / "pds")
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    r = subprocess.run([sys.executable, "launch.py", "infer", "--model", str(geom_model), "--pds",
+                        str(tmp_path / "pds"), "--out", str(tmp_path / "out")], cwd=ROOT, env=env,
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 1, r.stderr[-2000:]
+    assert len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert NAVCAM_LABEL.name in r.stderr and "stereo partner" in r.stderr and "NRF_" in r.stderr
+    assert not (tmp_path / "out" / "infer.json").exists()

@@ -15,6 +15,14 @@ memory bandwidth measured here by a large copy).
 (jtrav/ace_truth.py: random 10-20 deg slopes with rocks, 120 poses each, and flat ground):
 
     python benchmarks/deploy_bench.py --ace [--seeds 0:20]
+
+`--hazard` measures the hazard model of the cycle with and without the range input, side by side on
+one core: two untrained exports of the default experiment's model (benchmarks/serve_bench.py), one
+on texture tokens, one on texture + geom-v1 tokens fed this benchmark's range image and a 5 deg
+pitch; best-of-N onnxruntime time of each and their ratio, and the NumPy geometry channels alone
+(input_pipeline.geometry.frame_tokens). `--factor` / `--encoder-size` shrink it for a quick check:
+
+    python benchmarks/deploy_bench.py --hazard [--factor 0.25 --encoder-size 112 154] [--repeats 5]
 """
 
 import os
@@ -109,13 +117,57 @@ def ace_tightness(seeds, slope_deg=(10.0, 20.0)) -> int:
     return 0
 
 
+def hazard_cost(factor: float, encoder_size, repeats: int) -> int:
+    """The hazard model with vs without the range input, side by side, one onnxruntime thread."""
+    import tempfile
+
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    from serve_bench import _export_default, bench_camera
+
+    from input_pipeline import geometry
+    from jtrav.serve.backends import OnnxBackend
+
+    cam, depth = bench_camera(factor)
+    hw = (int(cam.height), int(cam.width))
+    with tempfile.TemporaryDirectory() as tmp:
+        paths = {k: pathlib.Path(tmp) / f"{k}.onnx" for k in ("plain", "range")}
+        t0 = time.perf_counter()
+        _export_default(paths["plain"], hw=hw, encoder_size=encoder_size)
+        _export_default(paths["range"], hw=hw, encoder_size=encoder_size, camera=cam)
+        print(f"exported two untrained models for {hw[1]} x {hw[0]} frames in {time.perf_counter() - t0:.0f} s")
+        be = {k: OnnxBackend(v, threads=1) for k, v in paths.items()}
+        x = np.random.default_rng(1).uniform(0, 1, (1, *hw)).astype(np.float32)
+        q = np.array([[0.9990482, 0.0, 0.0436194, 0.0]])   # pitched 5 deg
+        grid = tuple(be["range"].sidecar["grid"])
+        res = {}
+        for _ in range(2):   # alternate, so both see the same load
+            res.setdefault("plain", []).append(best_of(lambda: be["plain"](x), repeats)[0])
+            res.setdefault("range", []).append(best_of(lambda: be["range"](x, depth[None], q), repeats)[0])
+            res.setdefault("numpy", []).append(best_of(lambda: geometry.frame_tokens(depth, cam, q[0], grid), repeats)[0])
+    t = {k: min(v) for k, v in res.items()}
+    print(f"hazard model, {hw[1]} x {hw[0]} frame, encoder grid {grid[0]} x {grid[1]}, best of {2 * repeats}, one thread")
+    print(f"  without range (image in)                : {t['plain'] * 1e3:8.1f} ms")
+    print(f"  with range (image, range, level in)     : {t['range'] * 1e3:8.1f} ms  = {t['range'] / t['plain']:.3f} x "
+          f"(+{(t['range'] - t['plain']) * 1e3:.1f} ms)")
+    print(f"  the {geometry.DIM} geometry channels alone (NumPy)  : {t['numpy'] * 1e3:8.1f} ms "
+          f"(load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores)")
+    return 0
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--ace", action="store_true", help="measure ACE's tightness instead of the planning cycle")
     ap.add_argument("--seeds", default="0:20", help="terrain seeds for --ace, START:STOP (default 0:20)")
     ap.add_argument("--slopes", default="10:20", help="plane slopes for --ace, LO:HI degrees (default 10:20)")
+    ap.add_argument("--hazard", action="store_true",
+                    help="measure the hazard model with vs without the range input instead of the cycle")
+    ap.add_argument("--factor", type=float, default=1.0, help="--hazard: the frame resampled by this")
+    ap.add_argument("--encoder-size", type=int, nargs=2, default=None, metavar=("H", "W"),
+                    help="--hazard: the texture bank's image size (default 420 x 560)")
     args = ap.parse_args(argv)
+    if args.hazard:
+        return hazard_cost(args.factor, args.encoder_size, args.repeats)
     if args.ace:
         a, b = (int(v) for v in args.seeds.split(":"))
         lo, hi = (float(v) for v in args.slopes.split(":"))

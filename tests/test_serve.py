@@ -533,3 +533,32 @@ def test_the_c_client_sends_v2_with_a_range_file(geom_server, geom_backend, tmp_
     # the v1 path to this model: status 12 and the server's message
     rv1 = subprocess.run(base, capture_output=True, text=True, timeout=60)
     assert rv1.returncode == 3 and "status 12" in rv1.stderr and "stereo range" in rv1.stderr
+
+
+def test_jax_backend_of_a_geometry_run_takes_v2_and_refuses_v1():
+    """The JAX backend of a run on geometry channels (here a random one): a v2 request is answered as
+    the Predictor given the range and the attitude; a v1 request gets NEEDS_RANGE."""
+    from jtrav.serve.backends import JaxBackend
+    from jtrav.serve.server import HazardServer
+    from ship_helpers import random_geometry_predictor
+
+    backend = JaxBackend.__new__(JaxBackend)   # a JaxBackend without a workdir: its predictor set directly
+    backend.predictor, backend.input_hw, backend.workdir = random_geometry_predictor(), RAW_HW, "random"
+    backend.needs_range = backend.predictor.needs_range
+    srv = HazardServer(backend, port=0)
+    t = threading.Thread(target=srv.serve_forever, daemon=True)
+    t.start()
+    try:
+        img = _image(np.random.default_rng(8))
+        r, q = _range_and_attitude(8)
+        with Client(*srv.address, timeout=60) as c:
+            got = c.infer(img, range_HxW=r, quaternion=q)
+            with pytest.raises(ServerError, match="NEEDS_RANGE.*version 2") as e:
+                c.infer(img)
+            assert e.value.status == 12
+        ref = backend.predictor(P.to_unit_float(img), r, quaternion=np.asarray(q, np.float32).astype(np.float64))
+        np.testing.assert_array_equal(got, ref.astype(np.float16).astype(np.float32))
+        assert backend.describe()["needs_range"] is True
+    finally:
+        srv.shutdown()
+        t.join(timeout=30)

@@ -3,18 +3,13 @@ coloured by slip, for the full method and for lambda_MM = 0.
 
 `track_features(workdir)` reads a run's test sols and returns the decoder features at their track
 pixels with each pixel's slip; `figure(path, runs)` draws one row of panels (PCA, t-SNE) per run;
-`sweep_figure` is what `launch.py sweep` calls (first finished seed of the rows `ours` and
-`ours_no_mm`). Projections come from scikit-learn; pixels are subsampled (seeded) so that t-SNE
+`pc_slip` how much of their main variation is slip; `launch.py sweep` draws them for its rows
+`ours` and `ours_no_mm` (`jtrav.sweep.latent_figure`). Projections come from scikit-learn; pixels are subsampled (seeded) so that t-SNE
 stays a few seconds.
 """
 
-import json
-import pathlib
 
 import numpy as np
-
-ROWS = (("ours", "full method"), ("ours_no_mm", "lambda_MM = 0"))
-
 
 def track_features(workdir, *, split=None, max_pixels=2000, seed=0):
     """(features_NxC, slip_N) at up to max_pixels track pixels of the run's test split (seeded pick)."""
@@ -82,28 +77,7 @@ def figure(path, runs):
     return path
 
 
-def sweep_figure(res, workdir, out):
-    """latents.png in `out` from the sweep's first finished seed of each of ROWS; its file name, or
-    None when a row has no finished run."""
-    from jtrav.sweep import run_dir
-
-    runs = []
-    by_row = {r["row"]: r for r in res["rows"]}
-    for row, title in ROWS:
-        r = by_row.get(row)
-        if not r or not r["seeds"]:
-            return None
-        wd = run_dir(workdir, row, r["candidate"], r["seeds"][0])
-        f, s = track_features(wd)
-        runs.append((f"{title} (seed {r['seeds'][0]})", f, s))
-    name = "latents.png"
-    figure(pathlib.Path(out) / name, runs)
-    stats = {title: {"n": int(len(s)), "pca_slip_spearman": _pc_slip(f, s)} for title, f, s in runs}
-    (pathlib.Path(out) / "latents.json").write_text(json.dumps(stats, indent=2) + "\n")
-    return name
-
-
-def _pc_slip(f, s):
+def pc_slip(f, s):
     """|Spearman| of the first two principal components with slip: how much of the features' main
     variation is slip (a number beside the picture)."""
     from scipy.stats import spearmanr

@@ -492,6 +492,29 @@ def format_markdown(res, *, figure=None, keep="") -> str:
     return "\n".join(lines) + "\n" + keep
 
 
+LATENT_ROWS = (("ours", "full method"), ("ours_no_mm", "lambda_MM = 0"))
+
+
+def latent_figure(res, workdir, out):
+    """latents.png (and latents.json) in `out` from the first finished seed of each of LATENT_ROWS,
+    like the paper's Fig. 5; its file name, or None when a row has no finished run."""
+    from jtrav import latents
+
+    runs = []
+    by_row = {r["row"]: r for r in res["rows"]}
+    for row, title in LATENT_ROWS:
+        r = by_row.get(row)
+        if not r or not r["seeds"]:
+            return None
+        f, s = latents.track_features(run_dir(workdir, row, r["candidate"], r["seeds"][0]))
+        runs.append((f"{title} (seed {r['seeds'][0]})", f, s))
+    name = "latents.png"
+    latents.figure(pathlib.Path(out) / name, runs)
+    stats = {title: {"n": int(len(s)), "pca_slip_spearman": latents.pc_slip(f, s)} for title, f, s in runs}
+    (pathlib.Path(out) / "latents.json").write_text(json.dumps(stats, indent=2) + "\n")
+    return name
+
+
 def write(res, out, *, workdir, log=print):
     """results.json and results.md (and the latent figure) into `out`; a hand-written analysis below
     ANALYSIS_MARK in an existing results.md is kept."""
@@ -501,13 +524,7 @@ def write(res, out, *, workdir, log=print):
     keep = ""
     if md.is_file() and ANALYSIS_MARK in md.read_text():
         keep = md.read_text().split(ANALYSIS_MARK, 1)[1].lstrip("\n")
-    figure = None
-    try:
-        from jtrav import latents
-
-        figure = latents.sweep_figure(res, workdir, out)
-    except ImportError:
-        pass
+    figure = latent_figure(res, workdir, out)
     (out / "results.json").write_text(json.dumps(res, indent=2, allow_nan=False) + "\n")
     md.write_text(format_markdown(res, figure=figure, keep=keep))
     log(f"wrote {out / 'results.md'} and {out / 'results.json'}")

@@ -26,7 +26,7 @@ N_IMAGES = 4
 def _class_image(sol, frame):
     """Truth class index per pixel of the left image (-1: no ground), and the truth range: the
     features job's own truth_class over every pixel."""
-    from input_pipeline.features import truth_class
+    from input_pipeline.truth import truth_class
     from jtrav.deploy import frames as rf
 
     rng = frame.load_range()

@@ -115,7 +115,7 @@ def test_pixel_truth_columns_are_the_dense_truth_function(built):
     from its position at the image (vehicle_slip_toward with its pose's pitch), clipped to [0, 1]."""
     from jtrav.deploy import frames as rf
     from jtrav.sim.slip import vehicle_slip_toward
-    from input_pipeline.features import truth_points
+    from input_pipeline.truth import truth_points
 
     run = built["truth"]
     ds = m2020.open_dataset(run["world"])

@@ -7,7 +7,7 @@ import sys
 import numpy as np
 import pytest
 
-from input_pipeline import hazards, pipeline, records, shard_reader, splits
+from input_pipeline import hazards, pipeline, records, shard_reader, splits, truth
 from jtrav.errors import UsageError
 
 GRID, DIM, NF = (3, 4), 8, 5
@@ -289,7 +289,7 @@ def test_features_job_end_to_end(ci_world, tmp_path):
             on, total = on + int(np.sum(cls == rock)), total + int(np.sum(cls >= 0))
             t = fr.load_range()
             ys, xs = np.nonzero(t <= hazards.MAX_RANGE_M)
-            base = features.truth_class(sol.truth, fr.left_model, t, np.c_[xs, ys], frames.Pose(fr.position, fr.quaternion))
+            base = truth.truth_class(sol.truth, fr.left_model, t, np.c_[xs, ys], frames.Pose(fr.position, fr.quaternion))
             base_on, base_total = base_on + int(np.sum(base == rock)), base_total + int(np.sum(base >= 0))
     assert total > 50 and on / total > 5 * base_on / base_total
     # Resume: nothing is redone; other settings into the same folder are refused.

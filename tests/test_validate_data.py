@@ -8,7 +8,7 @@ import pytest
 from input_pipeline import m2020
 from input_pipeline.validate import validate_dataset
 from jtrav.jobs import validate_data
-from jtrav.sim import files
+from jtrav import files
 
 
 def _digest(root):

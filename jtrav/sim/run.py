@@ -2,7 +2,7 @@
 
 A sol is finished when its done.json exists (written last) and reads; finished sols are never
 redone, and a sol folder without a readable done.json is deleted and simulated again. Every file is
-written under a temporary name and renamed (jtrav/sim/files.py), so a killed run leaves no partial
+written under a temporary name and renamed (jtrav/files.py), so a killed run leaves no partial
 file under a final name; its temporary files are removed on the rerun. Worker processes die with
 the main process. `simulation.json` (written first) records what world a folder holds, so a resume
 with another preset, seed or sol count is refused instead of mixing worlds. `manifest.json` is
@@ -19,6 +19,7 @@ import numpy as np
 from tqdm import tqdm
 
 from input_pipeline import splits
+from jtrav import files
 from jtrav.sim import camera, realism, render, world
 from jtrav.errors import DataError, UsageError
 from jtrav.sim.presets import get_config
@@ -74,7 +75,7 @@ def simulate(out, preset="default", seed=0, sols=None, workers=1, *, holdout_reg
     out.mkdir(parents=True, exist_ok=True)
     ident = _identity(cfg, seed, holdout_region)
     id_path = out / "simulation.json"
-    world.files.remove_stale_parts(out)
+    files.remove_stale_parts(out)
     if id_path.exists():
         try:
             old = json.loads(id_path.read_text())
@@ -88,14 +89,14 @@ def simulate(out, preset="default", seed=0, sols=None, workers=1, *, holdout_reg
                              f"{old.get('seed')!r}, {old.get('config', {}).get('n_sols')} sols, holdout region {old.get('holdout_region')!r}); "
                              f"use another --out")
     else:
-        world.files.write_json(id_path, ident)
+        files.write_json(id_path, ident)
     stats = {i: world.load_done(out, i) for i, *_ in plan}
     todo = [(str(out), preset, sols, int(seed), i, region, split) for i, _, region, split in plan if stats[i] is None]
     t0 = time.perf_counter()
     bar = tqdm(total=len(plan), initial=len(plan) - len(todo), desc=f"simulate {preset}", unit="sol", disable=not progress)
     if workers > 1 and len(todo) > 1:
         ctx = multiprocessing.get_context("spawn")        # safe even when the caller has started jax
-        with ctx.Pool(min(workers, len(todo)), initializer=world.files.die_with_parent,
+        with ctx.Pool(min(workers, len(todo)), initializer=files.die_with_parent,
                       initargs=(os.getpid(),)) as pool:
             for i, st, _ in pool.imap_unordered(_one, todo):
                 stats[i] = st
@@ -109,7 +110,7 @@ def simulate(out, preset="default", seed=0, sols=None, workers=1, *, holdout_reg
     manifest = dict(format=world.FORMAT, format_version=world.FORMAT_VERSION, synthetic=True,
                     generator=dict(name="jtrav.sim", preset=cfg.preset, seed=int(seed)),
                     sols=[dict(name=name, region=region, split=split) for _, name, region, split in plan])
-    world.files.write_json(out / "manifest.json", manifest)
+    files.write_json(out / "manifest.json", manifest)
     summary = realism.summarize([stats[i] for i, *_ in plan])
     counts = realism.split_counts([stats[i] for i, *_ in plan], [split for *_, split in plan])
     return dict(manifest=manifest, realism=summary, split_counts=counts, seconds=time.perf_counter() - t0,

@@ -6,7 +6,8 @@ import shutil
 
 import numpy as np
 
-from jtrav.sim import camera, drive, files, planner, realism, render, slip
+from jtrav import files
+from jtrav.sim import camera, drive, planner, realism, render, slip
 from jtrav.sim.presets import CLASSES, REGIONS
 from jtrav.sim.terrain import make_terrain
 

@@ -1,6 +1,7 @@
 """Deterministic writers: the same arrays give the same bytes (no timestamps), written atomically
-(a `.part` name, then a rename: a file under its final name is always whole); and `die_with_parent`
-for worker processes."""
+(a `.part` name, then a rename: a file under its final name is always whole); `remove_stale_parts`
+for what a killed writer left, and `die_with_parent` for worker processes. Used by the simulator and
+the features job alike (neither owns them)."""
 
 import io
 import json

@@ -1,9 +1,11 @@
 """Deterministic writers: the same arrays give the same bytes (no timestamps), written atomically
 (a `.part` name, then a rename: a file under its final name is always whole); `remove_stale_parts`
 for what a killed writer left, and `die_with_parent` for worker processes. Used by the simulator and
-the features job alike (neither owns them)."""
+the features job alike (neither owns them); and `git_commit`, the checkout's commit that runs,
+exports and tables record."""
 
 import io
+import subprocess
 import json
 import os
 import pathlib
@@ -111,3 +113,23 @@ def remove_stale_parts(folder, suffixes=(".part",)) -> None:
         for f in folder.iterdir():
             if f.is_file() and f.name.endswith(tuple(suffixes)):
                 f.unlink(missing_ok=True)
+
+
+_REPO = pathlib.Path(__file__).resolve().parents[1]
+
+
+def git_commit(repo=_REPO, *, short: bool = False) -> str:
+    """The checkout's HEAD ('+dirty' when tracked files differ), the COMMIT file of a source
+    snapshot (`git archive HEAD`, which a long sweep can run from while the checkout moves on), or
+    'unknown' outside git."""
+    repo = pathlib.Path(repo)
+    if (repo / "COMMIT").is_file() and not (repo / ".git").exists():
+        return (repo / "COMMIT").read_text().strip()
+    try:
+        sha = subprocess.run(["git", "-C", str(repo), "rev-parse", *(["--short"] if short else []), "HEAD"],
+                             capture_output=True, text=True, timeout=10).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(repo), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, timeout=10).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    return sha + ("+dirty" if dirty else "") if sha else "unknown"

@@ -11,7 +11,6 @@ from __future__ import annotations
 import functools
 import json
 import pathlib
-import subprocess
 
 import jax
 import jax.numpy as jnp
@@ -20,20 +19,7 @@ from flax import nnx
 
 from input_pipeline import geometry
 from jtrav.errors import DataError, MissingFileError
-
-_REPO = pathlib.Path(__file__).resolve().parents[1]
-
-
-def git_commit(repo=_REPO) -> str:
-    """The checkout's commit (with '+dirty' when tracked files changed), or 'unknown' outside git."""
-    try:
-        sha = subprocess.run(["git", "-C", str(repo), "rev-parse", "HEAD"], capture_output=True,
-                             text=True, timeout=10, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "-C", str(repo), "status", "--porcelain", "--untracked-files=no"],
-                               capture_output=True, text=True, timeout=10).stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
-    return sha + ("+dirty" if dirty else "")
+from jtrav.files import git_commit
 
 
 def _features_metadata(data_dir) -> dict:

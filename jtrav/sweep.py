@@ -33,6 +33,7 @@ import numpy as np
 from input_pipeline import DEFAULT_ENCODER, DEFAULT_GEOMETRY
 from jtrav import objectives  # the tables config imports it too: no extra cost
 from jtrav.errors import ConfigError, ConfigFileError, UsageError
+from jtrav.files import git_commit
 from jtrav.sim.presets import FEATURES_IMAGE_SIZE
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -284,21 +285,6 @@ def job_commands(tables, workdir, *, seeds, quick=False, data=None, rows=None, l
 
 
 # --------------------------------------------------------------------------------- the tables
-def _git_commit() -> str:
-    """HEAD (short, '+uncommitted' when tracked files differ), or the COMMIT file of a source
-    snapshot (`git archive HEAD`, which a long sweep can run from while the checkout moves on)."""
-    if (ROOT / "COMMIT").is_file() and not (ROOT / ".git").exists():
-        return (ROOT / "COMMIT").read_text().strip()
-    try:
-        sha = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True,
-                             timeout=10).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT,
-                               capture_output=True, text=True, timeout=10).stdout.strip()
-        return sha + ("+uncommitted" if dirty else "") if sha else "unknown"
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
-
-
 def _where(path) -> str | None:
     """A path relative to the checkout, or only its last two parts when it lies outside (results
     files ship in the repository and must not point outside it)."""
@@ -372,7 +358,7 @@ def collect(tables, workdir, *, rows, seeds, chosen, cands, data, quick) -> dict
                                             _find(first_m, "rock_band", name).get(f"ci_{key}")) for key in ROCK}}
             refs.append(ref)
     meta = {"encoder": (first_m or {}).get("encoder"), "data_dir": _where(data), "world": _world(data),
-            "commit": _git_commit(), "quick": bool(quick), "seeds_requested": list(seeds),
+            "commit": git_commit(ROOT, short=True), "quick": bool(quick), "seeds_requested": list(seeds),
             "slip_unsafe_threshold": (first_m or {}).get("slip_unsafe_threshold"),
             "test_sols": ((first_m or {}).get("bootstrap") or {}).get("test_sols"),
             "n_boot": ((first_m or {}).get("bootstrap") or {}).get("n_boot"),

@@ -85,3 +85,17 @@ def test_input_pipeline_reaches_the_simulator_through_truth_only():
     mods, edges = _graph()
     users = sorted(m for m in mods if m.startswith("input_pipeline") and any(t.startswith("jtrav.sim") for t in edges[m]))
     assert users == ["input_pipeline.truth"]
+
+
+def test_one_commit_reader_for_runs_exports_and_tables(tmp_path):
+    import subprocess
+
+    from jtrav.files import git_commit
+
+    head = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
+    if head:  # a clone (CI): the full and the short form of HEAD
+        assert git_commit(ROOT).removesuffix("+dirty") == head
+        assert head.startswith(git_commit(ROOT, short=True).removesuffix("+dirty"))
+    (tmp_path / "COMMIT").write_text("abc1234\n")  # a `git archive` snapshot carries its commit
+    assert git_commit(tmp_path) == "abc1234"
+    assert git_commit(tmp_path / "nowhere") == "unknown"

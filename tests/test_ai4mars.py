@@ -280,8 +280,10 @@ def _resampled_counts(root, factor):
 def test_evaluation_end_to_end_with_the_tiny_run(layout, ci_run, tmp_path):
     root, stems = layout
     out = tmp_path / "out"
-    m = ai.evaluate_ai4mars(ci_run["run"], root, labels="test-min3", out=out, max_pixels_per_image=None,
-                            n_boot=100, progress=False, print_table=False)
+    from jtrav.inference import Predictor
+
+    m = ai.evaluate_ai4mars(ci_run["run"], root, Predictor.from_workdir(ci_run["run"]), labels="test-min3", out=out,
+                            max_pixels_per_image=None, n_boot=100, progress=False, print_table=False)
     geo = m["geometry"]
     want = g.rad_per_pixel(g.nominal_model("msl")) / g.trained_rad_per_pixel(ci_run["run"])
     assert geo["factor"] == pytest.approx(want) and geo["source_mrad_per_px"] == pytest.approx(0.82)

@@ -99,3 +99,11 @@ def test_one_commit_reader_for_runs_exports_and_tables(tmp_path):
     (tmp_path / "COMMIT").write_text("abc1234\n")  # a `git archive` snapshot carries its commit
     assert git_commit(tmp_path) == "abc1234"
     assert git_commit(tmp_path / "nowhere") == "unknown"
+
+
+def test_real_data_readers_take_the_predictor_from_their_job():
+    """jtrav/realdata reads real products; the job builds the Predictor (jtrav/inference.py, which
+    itself reads the training camera through realdata) and passes it in: no package circle."""
+    mods, edges = _graph()
+    assert not [m for m in mods if m.startswith("jtrav.realdata") and "jtrav.inference" in edges[m]]
+    assert any(t.startswith("jtrav.realdata") for t in edges["jtrav.inference"])

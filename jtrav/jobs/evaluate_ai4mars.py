@@ -47,8 +47,10 @@ def main(argv: list[str]) -> int:
         geometry.nominal(args.mission)
     except ValueError as e:
         raise UsageError(f"--mission {args.mission}: {e}") from None
-    evaluate_ai4mars(args.workdir, args.data, mission=args.mission, labels=args.labels, limit=args.limit,
+    from jtrav.inference import Predictor
+
+    predictor = Predictor.from_workdir(args.workdir, weights=args.weights)
+    evaluate_ai4mars(args.workdir, args.data, predictor, mission=args.mission, labels=args.labels, limit=args.limit,
                      out=args.out, max_pixels_per_image=args.max_pixels or None, n_boot=args.n_boot,
-                     num_figures=0 if args.no_figures else 4, weights=args.weights,
-                     progress=not args.no_progress)
+                     num_figures=0 if args.no_figures else 4, progress=not args.no_progress)
     return 0

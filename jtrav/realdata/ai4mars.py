@@ -441,12 +441,12 @@ def figure(path, shown: list[dict], *, title: str) -> None:
 
 
 # ---------------------------------------------------------------------------------------- evaluation
-def evaluate_ai4mars(workdir, data, *, mission: str = "msl", labels: str = "test-min3", limit: int | None = None,
-                     out=None, max_pixels_per_image: int | None = 5000, n_boot: int = 1000, seed: int = 0,
-                     num_figures: int = 4, weights=None, predictor=None, progress: bool = True,
-                     print_table: bool = True) -> dict:
-    """Score the run in `workdir` on one AI4Mars label set; writes metrics.json and
-    ai4mars_examples.png into `out` (default WORKDIR/eval_ai4mars_<mission>_<labels>)."""
+def evaluate_ai4mars(workdir, data, predictor, *, mission: str = "msl", labels: str = "test-min3",
+                     limit: int | None = None, out=None, max_pixels_per_image: int | None = 5000, n_boot: int = 1000,
+                     seed: int = 0, num_figures: int = 4, progress: bool = True, print_table: bool = True) -> dict:
+    """Score `predictor` (`jtrav.inference.Predictor.from_workdir(workdir)`, built by the caller) on one
+    AI4Mars label set; writes metrics.json and ai4mars_examples.png into `out` (default
+    WORKDIR/eval_ai4mars_<mission>_<labels>)."""
     from tqdm import tqdm
 
     from jtrav import evaluate as je
@@ -463,10 +463,6 @@ def evaluate_ai4mars(workdir, data, *, mission: str = "msl", labels: str = "test
     src_rad = geometry.rad_per_pixel(src_model)
     trained_rad = geometry.trained_rad_per_pixel(workdir)
     factor = src_rad / trained_rad
-    if predictor is None:
-        from jtrav.inference import Predictor
-
-        predictor = Predictor.from_workdir(workdir, weights=weights)
     window = predictor.image_hw_trained
     if window is None:
         raise FileNotFoundError(f"{workdir}: the run's training frames are not at hand, so the window the "

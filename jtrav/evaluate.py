@@ -543,18 +543,18 @@ def _numeric(d, prefix=""):
     return out
 
 
+def seed_stat(values) -> dict:
+    """Mean and std (ddof 1) of one metric over seeds, None / NaN values left out: {mean, std, n, values}."""
+    v = np.array([np.nan if x is None else float(x) for x in values], np.float64)
+    f = v[np.isfinite(v)]
+    return {"mean": float(f.mean()) if f.size else None, "std": float(f.std(ddof=1)) if f.size > 1 else None,
+            "n": int(f.size), "values": [None if not np.isfinite(x) else float(x) for x in v]}
+
+
 def summarize_seeds(per_seed: list[dict]) -> dict:
     """Mean and std (ddof 1) over seeds of every metric: top-level, per table row, per paired difference."""
     def agg(dicts):
-        keys = sorted({k for d in dicts for k in d})
-        res = {}
-        for k in keys:
-            v = np.array([d.get(k, np.nan) if d.get(k) is not None else np.nan for d in dicts], np.float64)
-            f = v[np.isfinite(v)]
-            res[k] = {"mean": float(f.mean()) if f.size else None,
-                      "std": float(f.std(ddof=1)) if f.size > 1 else None, "n": int(f.size),
-                      "values": [None if not np.isfinite(x) else float(x) for x in v]}
-        return res
+        return {k: seed_stat([d.get(k) for d in dicts]) for k in sorted({k for d in dicts for k in d})}
 
     top = agg([_numeric({k: v for k, v in m.items() if k not in ("rows", "paired")}) for m in per_seed])
     names = []

@@ -186,15 +186,33 @@ def plan(tables, *, workdir, data, seeds, quick):
     return cands, job
 
 
+def _rows(tables, rows) -> list[str]:
+    todo = list(rows or tables.ROWS)
+    bad = [r for r in todo if r not in tables.ROWS]
+    if bad:
+        raise UsageError(f"--rows {bad[0]!r}: the config's rows are {', '.join(tables.ROWS)}")
+    return todo
+
+
+def choose(workdir, row, cands, first) -> dict:
+    """The candidate the calib sols chose for `row` (the one candidate when there is one):
+    {"candidate", "scores", "overrides"}, or with "note" when its selection runs have not all finished."""
+    n = len(cands[row])
+    if n == 1:
+        return {"candidate": 0, "scores": None}
+    if not all(is_done(run_dir(workdir, row, k, first)) for k in range(n)):
+        return {"candidate": 0, "scores": None, "note": "selection not finished"}
+    scores = [json.loads((run_dir(workdir, row, k, first) / DONE).read_text())["calib_auroc"] for k in range(n)]
+    best = max(range(n), key=lambda k: scores[k])
+    return {"candidate": best, "scores": scores, "overrides": cands[row][best]}
+
+
 def run_sweep(tables, workdir, *, seeds, parallel=1, quick=False, data=None, out=None, rows=None, log=print,
               train=True) -> dict:
     """Every row x seed (skipping finished runs), then the tables; returns the results dict.
     train=False writes the tables of the runs finished so far and trains nothing."""
     workdir = pathlib.Path(workdir)
-    todo_rows = list(rows or tables.ROWS)
-    bad = [r for r in todo_rows if r not in tables.ROWS]
-    if bad:
-        raise UsageError(f"--rows {bad[0]!r}: the config's rows are {', '.join(tables.ROWS)}")
+    todo_rows = _rows(tables, rows)
     workdir.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
     data = ensure_data(workdir, quick=quick, data=data, log=log)
@@ -215,20 +233,11 @@ def run_sweep(tables, workdir, *, seeds, parallel=1, quick=False, data=None, out
     # 1. selection: rows with several candidates train each on the first seed, scored on calib
     first = seeds[0]
     run_all([job(r, k, first, select=True) for r in todo_rows if len(cands[r]) > 1 for k in range(len(cands[r]))])
-    chosen = {}
-    for r in todo_rows:
-        if len(cands[r]) == 1:
-            chosen[r] = {"candidate": 0, "scores": None}
-            continue
-        if not all(is_done(run_dir(workdir, r, k, first)) for k in range(len(cands[r]))):
-            chosen[r] = {"candidate": 0, "scores": None, "note": "selection not finished"}
-            continue
-        scores = [json.loads((run_dir(workdir, r, k, first) / DONE).read_text())["calib_auroc"]
-                  for k in range(len(cands[r]))]
-        best = max(range(len(scores)), key=lambda k: scores[k])
-        chosen[r] = {"candidate": best, "scores": scores, "overrides": cands[r][best]}
-        (workdir / "runs" / r / "selection.json").write_text(json.dumps(chosen[r], indent=2) + "\n")
-        log(f"select {r}: candidate {best} {cands[r][best]} (calib protocol AUROC {scores})")
+    chosen = {r: choose(workdir, r, cands, first) for r in todo_rows}
+    for r, c in chosen.items():
+        if c["scores"] is not None:
+            (workdir / "runs" / r / "selection.json").write_text(json.dumps(c, indent=2) + "\n")
+            log(f"select {r}: candidate {c['candidate']} {c['overrides']} (calib protocol AUROC {c['scores']})")
     # 2. every seed of every row with its chosen candidate, seed-major so that a partial sweep
     # has every row at the seeds it reached
     run_all([job(r, chosen[r]["candidate"], s) for s in seeds for r in todo_rows])
@@ -239,7 +248,6 @@ def run_sweep(tables, workdir, *, seeds, parallel=1, quick=False, data=None, out
     out = pathlib.Path(out) if out else ROOT / "docs"
     write(res, out, workdir=workdir, log=log)
     return res
-
 
 
 def job_commands(tables, workdir, *, seeds, quick=False, data=None, rows=None, log=print) -> tuple[list[str], list[str]]:
@@ -253,25 +261,17 @@ def job_commands(tables, workdir, *, seeds, quick=False, data=None, rows=None, l
     import shlex
 
     workdir = pathlib.Path(workdir).absolute()
-    todo_rows = list(rows or tables.ROWS)
-    bad = [r for r in todo_rows if r not in tables.ROWS]
-    if bad:
-        raise UsageError(f"--rows {bad[0]!r}: the config's rows are {', '.join(tables.ROWS)}")
+    todo_rows = _rows(tables, rows)
     data = ensure_data(workdir, quick=quick, data=data, log=log)
     cands, job = plan(tables, workdir=workdir, data=pathlib.Path(data).absolute(), seeds=seeds, quick=quick)
     jobs, waiting = [], []
     for r in todo_rows:
-        if len(cands[r]) == 1:
-            jobs += [job(r, 0, s) for s in seeds]
-            continue
-        select = [job(r, k, seeds[0], select=True) for k in range(len(cands[r]))]
-        if not all(is_done(j["workdir"]) for j in select):
-            jobs += select
+        c = choose(workdir, r, cands, seeds[0])
+        if "note" in c:  # its selection runs first; the seeds once the calib sols have chosen
+            jobs += [job(r, k, seeds[0], select=True) for k in range(len(cands[r]))]
             waiting.append(r)
-            continue
-        scores = [json.loads((pathlib.Path(j["workdir"]) / DONE).read_text())["calib_auroc"] for j in select]
-        best = max(range(len(scores)), key=lambda k: scores[k])
-        jobs += [job(r, best, s) for s in seeds]
+        else:
+            jobs += [job(r, c["candidate"], s) for s in seeds]
     env = (f"PYTHONPATH={shlex.quote(str(ROOT))} JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=1 "
            f"JAX_COMPILATION_CACHE_DIR={shlex.quote(str(workdir / 'jax_cache'))}")
     lines = []
@@ -308,11 +308,10 @@ def _world(data) -> dict:
 
 
 def _stat(values, ci=None) -> dict:
-    v = np.array([np.nan if x is None else float(x) for x in values], np.float64)
-    f = v[np.isfinite(v)]
-    return {"mean": float(f.mean()) if f.size else None, "std": float(f.std(ddof=1)) if f.size > 1 else None,
-            "n": int(f.size), "values": [None if not np.isfinite(x) else float(x) for x in v],
-            "ci_first_seed": ci}
+    """evaluate's seed statistics of one metric, with the first seed's interval over test sols."""
+    from jtrav.evaluate import seed_stat
+
+    return {**seed_stat(values), "ci_first_seed": ci}
 
 
 def _find(m, set_name, predictor):

@@ -169,3 +169,30 @@ def test_the_sweep_makes_the_main_jobs_features(tmp_path, monkeypatch):
     assert out == default.features_folder(world, args)
     assert (k["encoder"], k["geometry"], tuple(k["image_size"])) == (args.encoder, args.geometry, tuple(args.image_size))
     assert tuple(args.image_size) == FEATURES_IMAGE_SIZE["default"] and CI_IMAGE_SIZE == FEATURES_IMAGE_SIZE["ci"]
+
+
+def test_the_calib_choice_is_made_in_one_place_for_the_sweep_and_its_job_list(tmp_path):
+    """`choose` picks the candidate with the best calib AUROC once its selection runs have all
+    finished; `run_sweep` and `--emit-jobs` (job_commands) both go through it."""
+    import inspect
+    import types
+
+    from jtrav import sweep
+
+    cands = {"a": [[], ["--config.stage1.lr=3e-3"]], "b": [[]]}
+    assert sweep.choose(tmp_path, "b", cands, 0) == {"candidate": 0, "scores": None}
+    assert sweep.choose(tmp_path, "a", cands, 0)["note"] == "selection not finished"
+    for k, auroc in enumerate((0.61, 0.72)):
+        wd = sweep.run_dir(tmp_path, "a", k, 0)
+        wd.mkdir(parents=True)
+        (wd / sweep.DONE).write_text(json.dumps({"calib_auroc": auroc}))
+    assert sweep.choose(tmp_path, "a", cands, 0) == {"candidate": 1, "scores": [0.61, 0.72],
+                                                      "overrides": ["--config.stage1.lr=3e-3"]}
+    # the job list now has the chosen candidate's seeds, less seed 0, which its selection run was
+    tables = types.SimpleNamespace(ROWS={"a": ("ours", {}, ("II",), "a")}, CANDIDATES=cands,
+                                   __file__=str(ROOT / "experiments" / "paper_tables.py"))
+    (tmp_path / "feats").mkdir()
+    (tmp_path / "feats" / "metadata.json").write_text("{}")
+    lines, waiting = sweep.job_commands(tables, tmp_path, seeds=[0, 1], data=tmp_path / "feats", log=lambda *a: None)
+    assert waiting == [] and len(lines) == 1 and "runs/a/c1/seed_1" in lines[0] and '"candidate": 1' in lines[0]
+    assert "choose(" in inspect.getsource(sweep.run_sweep)

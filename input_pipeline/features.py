@@ -294,9 +294,6 @@ def _write_json(path: pathlib.Path, obj) -> None:
 
 
 # --------------------------------------------------------------------------------- the job
-_WORKER = {}
-
-
 def _open(data):
     from input_pipeline import m2020
 
@@ -304,8 +301,6 @@ def _open(data):
 
 
 def _make_encoder(settings: Settings):
-    if _WORKER.get("given") is not None:
-        return _WORKER["given"]
     from jtrav.models.encoders import build_encoder
 
     kw = {} if settings.image_size is None else {"image_size": tuple(settings.image_size)}
@@ -316,20 +311,40 @@ def _features_spec(encoder):
     return records.example_features(grid=tuple(encoder.grid), dim=int(encoder.dim), num_freq=segments.F)
 
 
-def _worker_init(data, settings, parent_pid=None):
+@dataclasses.dataclass
+class SolWriter:
+    """What a process needs to write sols: the dataset, the encoder and the example spec. The build
+    makes one in-process (workers=1), or each pool process makes its own (`_worker_init`)."""
+
+    ds: object
+    encoder: object
+    spec: object
+
+    @classmethod
+    def make(cls, data, settings: Settings, encoder=None) -> "SolWriter":
+        enc = encoder if encoder is not None else _make_encoder(settings)
+        return cls(_open(data), enc, _features_spec(stored_encoder(enc, settings)))
+
+    def write(self, out, job: dict, settings: Settings, *, progress=None) -> dict:
+        sol = self.ds.sols[job["index"]]
+        return write_sol(pathlib.Path(out), sol, job["index"], job["split"], job["shard"], job["n_shards"],
+                         self.encoder, self.spec, settings, progress=progress)
+
+
+_PROCESS_WRITER: SolWriter | None = None  # a pool process's own, made by its initializer
+
+
+def _worker_init(data, settings, parent_pid):
+    """Pool initializer: the worker dies with the job's process and makes its SolWriter once."""
     from jtrav.files import die_with_parent
 
-    if parent_pid is not None:  # a worker process: it dies with the job
-        die_with_parent(parent_pid)
-    _WORKER["ds"] = _open(data)
-    _WORKER["enc"] = _make_encoder(settings)
-    _WORKER["spec"] = _features_spec(stored_encoder(_WORKER["enc"], settings))
+    global _PROCESS_WRITER
+    die_with_parent(parent_pid)
+    _PROCESS_WRITER = SolWriter.make(data, settings)
 
 
 def _worker_sol(out, job, settings):
-    sol = _WORKER["ds"].sols[job["index"]]
-    return write_sol(pathlib.Path(out), sol, job["index"], job["split"], job["shard"], job["n_shards"],
-                     _WORKER["enc"], _WORKER["spec"], settings)
+    return _PROCESS_WRITER.write(out, job, settings)
 
 
 def _done(out: pathlib.Path, job: dict, settings: Settings) -> dict | None:
@@ -362,11 +377,11 @@ def build_features(data, out, *, encoder: str = "texture", weights=None, image_s
     """
     from tqdm import tqdm
 
-    _WORKER.clear()
+    given = None
     if not isinstance(encoder, str):
         if workers > 1:
             raise ValueError("an encoder object runs in this process only: use workers=1 or an encoder name")
-        _WORKER["given"], encoder = encoder, encoder.name
+        given, encoder = encoder, encoder.name
 
     settings = Settings(encoder=encoder, weights=None if weights is None else str(weights),
                         image_size=None if image_size is None else tuple(int(v) for v in image_size),
@@ -413,13 +428,12 @@ def build_features(data, out, *, encoder: str = "texture", weights=None, image_s
     total = sum(j["frames"] for j in todo)
     bar = tqdm(total=total, unit="img", desc="features", disable=not progress or not todo)
     t0 = time.time()
+    writer = None
     if todo and workers <= 1:
-        _worker_init(data, settings)
+        writer = SolWriter.make(data, settings, given)
         for j in todo:
             bar.set_postfix_str(j["sol"])
-            sol = _WORKER["ds"].sols[j["index"]]
-            markers[j["sol"]] = write_sol(out, sol, j["index"], j["split"], j["shard"], j["n_shards"],
-                                          _WORKER["enc"], _WORKER["spec"], settings, progress=bar.update)
+            markers[j["sol"]] = writer.write(out, j, settings, progress=bar.update)
     elif todo:
         import concurrent.futures as cf
         import multiprocessing as mp
@@ -435,7 +449,8 @@ def build_features(data, out, *, encoder: str = "texture", weights=None, image_s
                     raise RuntimeError(f"features: sol {j['sol']} failed: {e}") from e
                 bar.update(j["frames"])
     bar.close()
-    return _finalize(out, ds, jobs, markers, settings, log=log, seconds=time.time() - t0)
+    encoder = writer.encoder if writer is not None else given
+    return _finalize(out, ds, jobs, markers, settings, encoder=encoder, log=log, seconds=time.time() - t0)
 
 
 def _encoder_from_markers(markers: dict):
@@ -524,10 +539,10 @@ def _json_safe(obj):
     return obj
 
 
-def _finalize(out, ds, jobs, markers, settings, *, log, seconds) -> dict:
+def _finalize(out, ds, jobs, markers, settings, *, encoder=None, log, seconds) -> dict:
     from input_pipeline import geometry
 
-    enc = stored_encoder(_WORKER.get("enc") or _encoder_from_markers(markers) or _make_encoder(settings), settings)
+    enc = stored_encoder(encoder or _encoder_from_markers(markers) or _make_encoder(settings), settings)
     spec = _features_spec(enc)
     split_shards = {s: [] for s in SPLITS}
     for j in sorted(jobs, key=lambda j: (j["split"], j["shard"])):

@@ -21,7 +21,7 @@ def track_features(workdir, *, split=None, max_pixels=2000, seed=0):
     from jtrav.train import load_model
 
     model, run, config = load_model(workdir)
-    source = je._eval_source(config, run, None)
+    source = je.eval_source(config, run, None)
     caps = config.eval.max_sizes.to_dict() if "max_sizes" in config.eval else None
     loader, _ = je.eval_loader(source, split or config.data.test_split, uncapped=False, max_sizes=caps)
     graphdef, params = nnx.split(model)

@@ -5,7 +5,7 @@ frozen encoder tokens hold slip at all, before any decoder is trained on them. d
 ("What the features carry") explains the table; this docstring is the contract.
 
 Reading (`read_split`). One unshuffled pass over a split with every stored track and dense row
-(`input_pipeline.pipeline.make_loader`, row axes at their stored maxima, as jtrav/evaluate.py
+(`input_pipeline.pipeline.make_loader`, row axes at their stored maxima, as jtrav/evaluate/predict.py
 reads). The tokens at a pixel are `jtrav.models.decoder.sample_features(feats, uv, image_hw)` of
 the stored tokens (float16 read as float32): bilinear on the patch grid, then L2-normalised,
 exactly as the decoder samples its own feature map. Each split keeps a uniform random subsample of

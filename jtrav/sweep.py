@@ -119,7 +119,7 @@ def calib_auroc(wd) -> float:
     from jtrav.train import load_model
 
     model, run, config = load_model(wd)
-    source = je._eval_source(config, run, None)
+    source = je.eval_source(config, run, None)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", jm.DegenerateMetricWarning)
         calib = je.predict_split(model, source, config.data.calib_split, progress=False)

@@ -415,3 +415,21 @@ def test_pixel_oracle_row_and_paired_against_truth_references():
     # a 4-column dataset says why the row is missing
     m4 = _metrics(fake_pred(rng), fake_pred(rng))
     assert "pixel_oracle" in m4["references_unavailable"]
+
+
+def test_choose_direction_is_the_calib_rule():
+    """One rule for every predictor: the sign and the protocol threshold come from calib; an earlier
+    run's row only without calib sols; the model keeps the threshold chosen for it."""
+    from jtrav.evaluate.scoring import choose_direction
+
+    score = np.array([0.9, 0.8, 0.2, 0.1])
+    unsafe = np.array([False, False, True, True])  # low = unsafe on calib: the sign flips
+    sign, thr, how = choose_direction("brightness", "protocol", (score, unsafe), {"sign": 1, "threshold": 5.0},
+                                      model_threshold=0.3)
+    assert (sign, how) == (-1, "calib") and -0.2 <= thr <= -0.1
+    assert choose_direction("brightness", "slip", None, {"sign": -1}, model_threshold=0.3) == (-1, None, "run")
+    assert choose_direction("brightness", "protocol", None, None, model_threshold=0.3) == (1, None, "default")
+    assert choose_direction("model", "protocol", (score, unsafe), None, model_threshold=0.3) == (1, 0.3, "default")
+    # a truth reference's direction is fixed (it is a slip): only its threshold comes from calib
+    sign, thr, how = choose_direction("ceiling", "protocol", (1 - score, unsafe), None, model_threshold=0.3)
+    assert sign == 1 and how == "calib" and thr is not None

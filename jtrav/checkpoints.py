@@ -16,7 +16,6 @@ what proves a restored checkpoint is the one that was saved.
 - `restore_params` (evaluation and inference, through `jtrav.train.load_model`) restores the
   stage's latest step into the tree the config's objective trains at that stage (`parts(stage)`)
   and refuses it if it is damaged: no older step is put in its place.
-- `read_run_json` / `read_config_json`: a run's run.json and config.json, with one-line errors
   naming the file and the field.
 - A checkpoint written before digests existed has no `digest` item: it is restored with a warning
   that it could not be verified.
@@ -37,7 +36,7 @@ from orbax.checkpoint.checkpoint_managers import preservation_policy, save_decis
 
 from jtrav import objectives
 from jtrav import train_step as ts
-from jtrav.errors import DataError, MissingFileError, read_json
+from jtrav.errors import DataError, MissingFileError
 
 _log = logging.getLogger(__name__)
 DIGEST_FORMAT = "jtrav-checkpoint-digest"
@@ -216,38 +215,3 @@ def restore_params(workdir, stage, *, template, config):
     finally:
         mngr.close()
     return {**state["frozen"], **state["params"]}, step
-
-
-# ---------------------------------------------------------------------------------- a run's files
-def read_run_json(path) -> dict:
-    """run.json of a finished run, with the fields evaluation reads checked (DataError names the file)."""
-    path = pathlib.Path(path)
-    if not path.is_file():
-        raise MissingFileError(f"{path}: not a finished training run (no run.json)")
-    run = read_json(path, "run.json")
-    if not isinstance(run, dict):
-        raise DataError(f"{path}: expected a JSON object, got {type(run).__name__}")
-    for key, kind in (("dim", int), ("num_freq", int), ("encoder", str), ("data_dir", str),
-                      ("slip_unsafe_threshold", (int, float)), ("train_split", str)):
-        if key not in run:
-            raise DataError(f"{path}: field {key!r} is missing")
-        if not isinstance(run[key], kind) or isinstance(run[key], bool):
-            raise DataError(f"{path}: field {key!r} must be {getattr(kind, '__name__', 'a number')}, got {run[key]!r}")
-    return run
-
-
-def read_config_json(path):
-    """config.json of a run as a ConfigDict (DataError names the file when it is unreadable)."""
-    import ml_collections
-
-    path = pathlib.Path(path)
-    if not path.is_file():
-        raise MissingFileError(f"{path}: the run's config is missing")
-    d = read_json(path, "run config")
-    if not isinstance(d, dict):
-        raise DataError(f"{path}: expected a JSON object, got {type(d).__name__}")
-    for key in ("model", "stage1", "stage2", "data", "eval"):
-        if not isinstance(d.get(key), dict):
-            raise DataError(f"{path}: field {key!r} is missing or not an object")
-    return ml_collections.ConfigDict(d)
-

@@ -31,6 +31,7 @@ import numpy as np
 
 from jtrav.serve.backends import SIDECAR_FORMAT, SIDECAR_VERSION, load_sidecar, onnx_session, sidecar_path  # noqa: F401
 from jtrav.serve.protocol import to_unit_float
+from jtrav.rundir import Run
 
 TOLERANCE = 1e-4
 NORMALISATION = "uint8 / 255, uint16 (12-bit) / 4095, as float32 in [0, 1]"
@@ -183,12 +184,10 @@ def _features_settings(workdir):
 
     from input_pipeline.features import Settings
 
-    saved = {}
     try:
-        run = json.loads((pathlib.Path(workdir) / "run.json").read_text())
-        saved = json.loads((pathlib.Path(run["data_dir"]) / "_settings.json").read_text()).get("settings", {})
-    except (OSError, ValueError, KeyError, TypeError):
-        pass
+        saved = Run(workdir).features.settings()
+    except (OSError, ValueError):  # DataError is a ValueError: defaults where the run's files are unusable
+        saved = {}
     known = {f.name for f in dataclasses.fields(Settings)}
     kw = {k: (tuple(v) if isinstance(v, list) else v) for k, v in saved.items() if k in known}
     kw.setdefault("encoder", "texture")

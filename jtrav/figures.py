@@ -6,8 +6,6 @@ fourth panel shows the image-row prior, its alarm boundary and how much of the i
 every reference predictor of `jtrav.references` on the same pixels.
 """
 
-import json
-import pathlib
 
 import jax
 import matplotlib
@@ -16,6 +14,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from sklearn.metrics import precision_recall_curve, roc_curve  # noqa: E402
+from jtrav.rundir import FeaturesDir
 
 
 def roc_pr(path, curves, *, title=""):
@@ -57,14 +56,9 @@ def roc_pr(path, curves, *, title=""):
 
 def _raw_image(source, ex):
     """The example's left NavCam image from the sols the features were made from, or None."""
-    settings = pathlib.Path(str(source.dir)) / "_settings.json"
     try:
         from input_pipeline import m2020
-
-        data = pathlib.Path(json.loads(settings.read_text())["data"])
-        if not data.is_absolute() and not data.exists():
-            data = settings.parent.parent / data.name
-        ds = m2020.open_dataset(data)
+        ds = m2020.open_dataset(FeaturesDir(str(source.dir)).raw_sols())
         sol = ds.sols[int(ex["sol_index"])]
         return sol.name, sol.frames[int(ex["frame_index"])].load_left()
     except Exception:  # figures must not fail an evaluation; the panel says the image is missing

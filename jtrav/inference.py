@@ -9,8 +9,6 @@ the features dataset's metadata) and the hazard comes back at the input's own pi
 from __future__ import annotations
 
 import functools
-import json
-import pathlib
 
 import jax
 import jax.numpy as jnp
@@ -18,22 +16,17 @@ import numpy as np
 from flax import nnx
 
 from input_pipeline import geometry
-from jtrav.errors import DataError, MissingFileError
+from jtrav.errors import MissingFileError
 from jtrav.files import git_commit
+from jtrav.rundir import FeaturesDir
 
 
 def _features_metadata(data_dir) -> dict:
-    path = pathlib.Path(data_dir) / "metadata.json"
-    if not path.is_file():
-        raise MissingFileError(f"{path}: the run's features metadata is missing (run.json field "
-                                "'data_dir' names the features dataset the run was trained on)")
-    try:
-        meta = json.loads(path.read_text())
-        enc = meta["encoder"]
-        name = enc["name"]
-    except (json.JSONDecodeError, KeyError, TypeError) as e:
-        raise DataError(f"{path}: field 'encoder' missing or malformed ({e})") from None
-    return {"meta": meta, "encoder": enc, "name": name}
+    feats = FeaturesDir(data_dir)
+    if not feats.exists():
+        raise MissingFileError(f"{feats.metadata_file}: the run's features metadata is missing (run.json field "
+                               "'data_dir' names the features dataset the run was trained on)")
+    return {"meta": feats.metadata, "encoder": feats.encoder, "name": feats.encoder["name"]}
 
 
 def _training_left_model(data_dir):

@@ -58,7 +58,8 @@ import warnings
 
 import numpy as np
 
-from jtrav.errors import DataError, read_json
+from jtrav.errors import DataError
+from jtrav.rundir import FeaturesDir
 
 SPLITS = ("train", "calib", "test")
 UNSAFE_QUANTILE = 0.9
@@ -105,19 +106,11 @@ def _ref_columns(metadata: dict, n_cols: int, meta_file) -> list[str]:
 
 
 def read_metadata(data_dir) -> dict:
-    """metadata.json of a features dataset; DataError naming the file and field when it is unusable."""
-    data_dir = pathlib.Path(data_dir)
-    meta_file = data_dir / "metadata.json"
-    if not meta_file.is_file():
-        raise DataError(f"{meta_file}: missing (not a features dataset, or one whose writing did not finish); "
-                        "make one with `python launch.py features`")
-    meta = read_json(meta_file, "features metadata")
-    if not isinstance(meta, dict):
-        raise DataError(f"{meta_file}: expected a JSON object, got {type(meta).__name__}")
-    splits = meta.get("splits")
-    if not isinstance(splits, dict):
-        raise DataError(f"{meta_file}: field splits: expected an object split -> sol names, got {splits!r}")
-    return meta
+    """metadata.json of a features dataset with its splits (`jtrav.rundir.FeaturesDir`); DataError
+    naming the file and field when it is unusable."""
+    feats = FeaturesDir(data_dir)
+    feats.splits  # noqa: B018  (checked: the probe reads every split)
+    return feats.metadata
 
 
 def encoder_name(meta: dict) -> str:

@@ -35,6 +35,7 @@ from jtrav import objectives  # the tables config imports it too: no extra cost
 from jtrav.errors import ConfigError, ConfigFileError, UsageError
 from jtrav.files import git_commit
 from jtrav.sim.presets import FEATURES_IMAGE_SIZE
+from jtrav.rundir import FeaturesDir
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 DONE = "sweep_done.json"
@@ -300,9 +301,9 @@ def _where(path) -> str | None:
 def _world(data) -> dict:
     """Preset and seed of the world the features were made from (its simulation.json), if found."""
     try:
-        settings = json.loads((pathlib.Path(data) / "_settings.json").read_text())
-        sim = json.loads((pathlib.Path(settings["data"]) / "simulation.json").read_text())
-        return {"preset": sim.get("preset"), "seed": sim.get("seed"), "dir": _where(settings["data"])}
+        raw = FeaturesDir(data).raw_sols()
+        sim = json.loads((raw / "simulation.json").read_text())
+        return {"preset": sim.get("preset"), "seed": sim.get("seed"), "dir": _where(raw)}
     except (OSError, KeyError, ValueError, TypeError):
         return {"preset": None, "seed": None, "dir": None}
 

@@ -26,6 +26,7 @@ from jtrav.data import Source, dump_json
 from jtrav.errors import DataError
 from jtrav.metric_writer import MetricWriter
 from jtrav.models.traversability import init_params
+from jtrav.rundir import Run
 
 _log = logging.getLogger(__name__)
 
@@ -186,8 +187,8 @@ def train(config, workdir, *, progress=True) -> dict:
 def load_model(workdir):
     """The trained TravModel of a run (stage 2's checkpoint holds every part) and its run.json."""
     workdir = pathlib.Path(workdir)
-    run = checkpoints.read_run_json(workdir / "run.json")  # a damaged file: one line naming it
-    config = checkpoints.read_config_json(workdir / "config.json")
+    rd = Run(workdir)
+    run, config = rd.info, rd.config  # a missing or damaged file: one line naming it
     graphdef, template = init_params(config.model, feat_dim=run["dim"], psd_dim=run["num_freq"])
     pure, _ = checkpoints.restore_params(workdir, "stage2", template=template, config=config)
     return nnx.merge(graphdef, pure), run, config

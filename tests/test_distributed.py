@@ -25,6 +25,7 @@ from conftest import ROOT
 from input_pipeline import pipeline
 from jtrav import checkpoints, distributed
 from jtrav.errors import UsageError
+from jtrav.rundir import Run
 from jtrav.fake_data import FakeLoader
 from jtrav.models.traversability import init_params
 from test_pipeline import GRID, DIM, NF, write_tiny
@@ -174,8 +175,7 @@ def runs(tiny, tmp_path_factory):
 
 
 def _params(workdir):
-    config = checkpoints.read_config_json(workdir / "config.json")
-    run = checkpoints.read_run_json(workdir / "run.json")
+    config, run = Run(workdir).config, Run(workdir).info
     _, template = init_params(config.model, feat_dim=run["dim"], psd_dim=run["num_freq"])
     params, step = checkpoints.restore_params(workdir, "stage2", template=template, config=config)
     return jax.tree.map(np.asarray, params), step

@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 
 from conftest import ROOT
+from jtrav.rundir import Run
 from input_pipeline import m2020
 from input_pipeline.m2020 import DataError
 
@@ -353,7 +354,7 @@ def test_train_resumes_from_the_newest_good_checkpoint(ci_run, run, capsys):
     steps = _steps(run, "stage1")
     assert len(steps) >= 2, steps
     flip(_largest_state_file(run / "checkpoints" / "stage1" / str(steps[-1])), n=64)
-    config = checkpoints.read_config_json(run / "config.json")
+    config = Run(run).config
     train(config, run, progress=False)
     out = capsys.readouterr().out
     assert f"stage1 step {steps[-1]}" in out and "skipped" in out, out

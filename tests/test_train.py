@@ -146,10 +146,11 @@ def test_evaluate_refuses_features_of_another_encoder(ci, tmp_path):
 
 
 def _restore(run):
-    from jtrav.checkpoints import read_config_json, restore_params
+    from jtrav.checkpoints import restore_params
     from jtrav.models.traversability import init_params
+    from jtrav.rundir import Run
 
-    config = read_config_json(run / "config.json")
+    config = Run(run).config
     meta = json.loads((run / "run.json").read_text())
     _, template = init_params(config.model, feat_dim=meta["dim"], psd_dim=meta["num_freq"])
     return {stage: restore_params(run, stage, template=template, config=config) for stage in ("stage1", "stage2")}

@@ -48,6 +48,7 @@ from jtrav.evaluate.scoring import (DEFAULT_EVAL, PROTOCOL_METRICS, RANK_METRICS
                                     hazard_labels, label_sets, pixel_table, protocol_scores)
 from jtrav.evaluate.report import (format_holdout_table, format_seeds_table, format_table, holdout_row, json_safe,
                                    seed_stat, summarize_seeds, write_seeds)
+from jtrav.rundir import FeaturesDir, Run
 
 __all__ = ["DEFAULT_EVAL", "PROTOCOL_METRICS", "RANK_METRICS", "ROWS", "SETS", "compute_metrics", "eval_loader",
            "eval_source", "evaluate", "evaluate_seeds", "evaluation_tables", "features_for_raw", "format_holdout_table",
@@ -68,10 +69,7 @@ def evaluate_seeds(workdir, seeds: int, data_dir=None, *, progress=True, figures
     name = "metrics_seeds.json" if data_dir is None else f"metrics_seeds_{pathlib.Path(str(data_dir)).name}.json"
     if data_dir is not None and data_dir != "fake" and is_raw_dataset(data_dir):
         # the seeds share their features settings: encode the raw sols once, under seed 0's run
-        run_file = pathlib.Path(workdir) / "run.json"
-        if not run_file.is_file():
-            raise MissingFileError(f"{run_file}: not a finished training run (no run.json)")
-        data_dir = features_for_raw(workdir, json.loads(run_file.read_text()), data_dir, progress=progress)
+        data_dir = features_for_raw(workdir, Run(workdir).info, data_dir, progress=progress)
     per = []
     for k in range(int(seeds)):
         wd = seed_workdir(workdir, k)
@@ -134,9 +132,7 @@ def _class_names(source) -> list | None:
     try:
         from input_pipeline import m2020
 
-        settings = pathlib.Path(str(source.dir)) / "_settings.json"
-        data = pathlib.Path(json.loads(settings.read_text())["data"])
-        for sol in m2020.open_dataset(data).sols:
+        for sol in m2020.open_dataset(FeaturesDir(str(source.dir)).raw_sols()).sols:
             if sol.truth is not None:
                 return list(sol.truth.class_names) or None
     except Exception:  # names are cosmetic: indices serve when the sols are not at hand
@@ -154,13 +150,13 @@ def features_for_raw(workdir, run, data_dir, *, progress=True) -> pathlib.Path:
     cached under workdir/eval_features/<folder name> (the sols' folder may be read-only)."""
     from input_pipeline.features import build_features
 
-    meta_file = pathlib.Path(run["data_dir"]) / "metadata.json"
-    if not meta_file.is_file():
-        raise MissingFileError(f"{meta_file}: the run's own features are gone, so their encoder settings "
-                                "are unknown; make features of the new sols with `launch.py features`")
-    settings = dict(json.loads(meta_file.read_text()).get("settings") or {})
+    feats = FeaturesDir(run["data_dir"])
+    if not feats.exists():
+        raise MissingFileError(f"{feats.metadata_file}: the run's own features are gone, so their encoder settings "
+                               "are unknown; make features of the new sols with `launch.py features`")
+    settings = dict(feats.metadata.get("settings") or {})
     if not settings.get("encoder"):
-        raise DataError(f"{meta_file}: field 'settings.encoder' is missing")
+        raise DataError(f"{feats.metadata_file}: field 'settings.encoder' is missing")
     out = pathlib.Path(workdir) / "eval_features" / pathlib.Path(str(data_dir)).resolve().name
     kw = {k: settings.pop(k) for k in ("encoder", "weights", "image_size", "split_seed", "seed") if k in settings}
     if kw.get("image_size") is not None:

@@ -7,6 +7,7 @@ import sys
 import time
 
 from jtrav.errors import UsageError
+from jtrav.rundir import Run
 
 
 def _parser():
@@ -79,7 +80,7 @@ def main(argv: list[str]) -> int:
     predictor = None
     if "learned" in modes:
         wd = pathlib.Path(args.workdir)
-        if not (wd / "run.json").is_file():
+        if not Run(wd).exists():
             print(f"launch.py drive: --workdir={wd}: no run.json (not a trained run)", file=sys.stderr)
             return 1
         from jtrav.inference import Predictor

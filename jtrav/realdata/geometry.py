@@ -28,6 +28,8 @@ import pathlib
 import numpy as np
 
 from jtrav.deploy.cahvore import CameraModel
+from jtrav.errors import MissingFileError
+from jtrav.rundir import FeaturesDir, Run
 
 _M2020_LABEL_MODEL = pathlib.Path(__file__).resolve().parents[1] / "sim" / "data" / "m2020_navcam_left_sol629.json"
 
@@ -176,25 +178,12 @@ def trained_data_dir(path) -> pathlib.Path:
     p = pathlib.Path(path)
     if (p / "manifest.json").is_file():
         return p
-    if (p / "run.json").is_file():
-        run = json.loads((p / "run.json").read_text())
-        data = run.get("data_dir")
-        if not data or str(data) == "fake":
-            raise ValueError(f"{p / 'run.json'}: field 'data_dir' is {data!r}: the run was not trained on "
-                             "camera frames, so its angular resolution is unknown")
-        return trained_data_dir(data)
-    settings = p / "_settings.json"
-    if settings.is_file():
-        data = json.loads(settings.read_text()).get("data")
-        if not data:
-            raise ValueError(f"{settings}: field 'data' is missing")
-        raw = pathlib.Path(data)
-        if not (raw / "manifest.json").is_file():
-            raise FileNotFoundError(f"{settings}: names the raw sols {raw}, but {raw / 'manifest.json'} "
-                                    "is missing")
-        return raw
-    raise FileNotFoundError(f"{p}: neither a run (run.json), a features folder (_settings.json) nor raw "
-                            "sols (manifest.json)")
+    if Run(p).exists():
+        return Run(p).raw_sols()
+    if FeaturesDir(p).settings_file.is_file():
+        return FeaturesDir(p).raw_sols()
+    raise MissingFileError(f"{p}: neither a run (run.json), a features folder (_settings.json) nor raw "
+                           "sols (manifest.json)")
 
 
 def trained_rad_per_pixel(run_dir_or_data_dir) -> float:

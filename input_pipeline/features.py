@@ -32,6 +32,13 @@ from input_pipeline.splits import SPLITS, assign_splits  # noqa: F401  (features
 from input_pipeline.truth import (dense_truth, interval_true_slip, merge_acc, negatives_report, pixel_truth,
                                   quality_acc, quality_rows, truth_class, truth_points, truth_range)
 from jtrav.errors import DataError, UsageError, read_json
+from input_pipeline import geometry
+from input_pipeline import m2020
+from input_pipeline import stereo
+from jtrav.deploy import frames as rf
+from jtrav.files import die_with_parent
+from jtrav.files import remove_stale_parts
+from jtrav.models.encoders import build_encoder
 
 
 @dataclasses.dataclass(frozen=True)
@@ -74,8 +81,6 @@ class Settings:
 
 def stored_encoder(enc, settings: Settings):
     """Name, grid and dim of the tokens as stored: the encoder's, with the geometry channels appended."""
-    from input_pipeline import geometry
-
     if not settings.geometry or enc.name.endswith("+" + settings.geometry):
         return enc
     return types.SimpleNamespace(name=geometry.encoder_name(enc.name, settings.geometry), grid=tuple(enc.grid),
@@ -103,8 +108,6 @@ def image_bits(sol, image) -> int:
 
 def stereo_range(fr, left_HxW, settings: "Settings", bits: int) -> np.ndarray:
     """The range every label reads: stereo from the frame's left/right pair (input_pipeline/stereo.py)."""
-    from input_pipeline import stereo
-
     opts = {} if settings.stereo_block_size is None else {"block_size": int(settings.stereo_block_size)}
     return stereo.stereo_range(left_HxW, fr.load_right(), fr.left_model, fr.right_model, bits=bits,
                                min_range_m=settings.stereo_min_range_m, max_range_m=settings.stereo_max_range_m,
@@ -140,7 +143,6 @@ def frame_labels(sol, k: int, segs: segments.Segments, settings: Settings, sol_i
     dense truth, seg_true_slip) and the reports in `stats`. `true_slip_S`: the sol's
     `interval_true_slip`, read once per sol by the caller (read here when None)."""
     segs_true_slip = interval_true_slip(sol.truth, segs.num) if true_slip_S is None else true_slip_S
-    from jtrav.deploy import frames as rf
 
     fr = sol.frames[k]
     image = fr.load_left()
@@ -227,8 +229,6 @@ def sol_examples(sol, sol_index: int, encoder, settings: Settings, stats: dict, 
         batch = np.stack(imgs + [imgs[-1]] * (settings.encode_batch - len(imgs)))  # one shape: one compile
         f = np.asarray(encoder(batch), np.float32)[: len(imgs)]
         if settings.geometry:
-            from input_pipeline import geometry
-
             g = np.stack([geometry.frame_tokens(*p["geometry"], grid=tuple(encoder.grid)) for p in pending])
             f = np.concatenate([f, g], axis=-1)
         out = []
@@ -295,14 +295,10 @@ def _write_json(path: pathlib.Path, obj) -> None:
 
 # --------------------------------------------------------------------------------- the job
 def _open(data):
-    from input_pipeline import m2020
-
     return m2020.open_dataset(data)
 
 
 def _make_encoder(settings: Settings):
-    from jtrav.models.encoders import build_encoder
-
     kw = {} if settings.image_size is None else {"image_size": tuple(settings.image_size)}
     return build_encoder(settings.encoder, weights=settings.weights, **kw)
 
@@ -336,8 +332,6 @@ _PROCESS_WRITER: SolWriter | None = None  # a pool process's own, made by its in
 
 def _worker_init(data, settings, parent_pid):
     """Pool initializer: the worker dies with the job's process and makes its SolWriter once."""
-    from jtrav.files import die_with_parent
-
     global _PROCESS_WRITER
     die_with_parent(parent_pid)
     _PROCESS_WRITER = SolWriter.make(data, settings)
@@ -386,7 +380,6 @@ def build_features(data, out, *, encoder: str = "texture", weights=None, image_s
     settings = Settings(encoder=encoder, weights=None if weights is None else str(weights),
                         image_size=None if image_size is None else tuple(int(v) for v in image_size),
                         split_seed=split_seed, seed=seed, **label_settings)
-    from input_pipeline import geometry
 
     settings = dataclasses.replace(settings, geometry=geometry.check_name(settings.geometry))
     if settings.wheels not in labels.WHEEL_SETS:
@@ -403,7 +396,6 @@ def build_features(data, out, *, encoder: str = "texture", weights=None, image_s
     except ValueError as e:
         raise DataError(f"{data}: {e}") from None
     cfg_file = out / "_settings.json"
-    from jtrav.files import remove_stale_parts
 
     remove_stale_parts(out, (".tmp",))  # what a killed run was writing (never a finished file)
     remove_stale_parts(out / "_sols", (".tmp",))
@@ -540,8 +532,6 @@ def _json_safe(obj):
 
 
 def _finalize(out, ds, jobs, markers, settings, *, encoder=None, log, seconds) -> dict:
-    from input_pipeline import geometry
-
     enc = stored_encoder(encoder or _encoder_from_markers(markers) or _make_encoder(settings), settings)
     spec = _features_spec(enc)
     split_shards = {s: [] for s in SPLITS}

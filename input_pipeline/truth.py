@@ -17,6 +17,8 @@ import numpy as np
 
 from input_pipeline import hazards
 from jtrav.errors import DataError
+from input_pipeline import stereo
+from jtrav.sim.slip import vehicle_slip_toward
 
 
 def truth_range(sol, fr) -> np.ndarray | None:
@@ -61,8 +63,6 @@ def pixel_truth(truth, site_Nx3, pose) -> np.ndarray:
     """N x 2 (pixel_slip, pixel_pitch_deg) at pixels' truth ground points (`truth_points`): the noise-free
     slip the rover would feel standing there heading from its position at the image, and its body
     pitch (`jtrav.sim.slip.vehicle_slip_toward`, the dense truth's function); NaN without truth."""
-    from jtrav.sim.slip import vehicle_slip_toward
-
     out = np.full((len(site_Nx3), 2), np.nan, np.float32)
     if truth is None or len(site_Nx3) == 0:
         return out
@@ -78,8 +78,6 @@ def dense_truth(truth, model, range_HxW, pose, *, n: int, rng) -> tuple[np.ndarr
     """Up to n visible terrain pixels (valid truth range) and the slip the rover would feel there: the
     noise-free slip of the rover standing on the point heading from its position at the image toward
     it (`jtrav.sim.slip.vehicle_slip_toward`: vehicle scale, six wheels)."""
-    from jtrav.sim.slip import vehicle_slip_toward
-
     ys, xs = np.nonzero(np.isfinite(range_HxW) & (range_HxW > 0))
     if len(xs) == 0:
         return np.zeros((0, 2), np.float32), np.zeros(0, np.float32)
@@ -113,8 +111,6 @@ def quality_acc(stereo_HxW, truth_HxW) -> dict:
     """Stereo-vs-truth counts per truth range band (`input_pipeline.stereo.BANDS_M`) of one image:
     pixels with truth, with a stereo range too, and histograms (`ERR_EDGES`) of the absolute and
     relative errors; `merge_acc` adds images up, `quality_rows` turns the sum into a table."""
-    from input_pipeline import stereo
-
     bands = stereo.BANDS_M
     E = len(ERR_EDGES) + 1
     acc = {"n_truth": np.zeros(len(bands), np.int64), "n_valid": np.zeros(len(bands), np.int64),
@@ -152,8 +148,6 @@ def _hist_median(h) -> float:
 
 def quality_rows(acc: dict | None) -> list[dict]:
     """Rows like `stereo.quality` (band, n_truth, valid_fraction, median_abs_error_m, median_rel_error)."""
-    from input_pipeline import stereo
-
     if acc is None:
         return []
     rows = []

@@ -19,6 +19,9 @@ from input_pipeline import geometry
 from jtrav.errors import MissingFileError
 from jtrav.files import git_commit
 from jtrav.rundir import FeaturesDir
+from jtrav.models.encoders import BUILDS, build_encoder
+from jtrav.realdata.geometry import trained_left_model
+from jtrav.train import load_model
 
 
 def _features_metadata(data_dir) -> dict:
@@ -32,8 +35,6 @@ def _features_metadata(data_dir) -> dict:
 def _training_left_model(data_dir):
     """The left NavCam model of the first frame the features were made from, or None when the raw
     sols are not at hand (a run copied without its world)."""
-    from jtrav.realdata.geometry import trained_left_model
-
     try:
         return trained_left_model(data_dir)
     except (OSError, ValueError):  # DataError is a ValueError; JSONDecodeError too
@@ -59,9 +60,6 @@ class Predictor:
 
         `weights`: the DINOv2 weights file when the run's features were made with DINOv2 and the
         path recorded in the features metadata has moved (nothing is ever downloaded)."""
-        from jtrav.models.encoders import BUILDS, build_encoder
-        from jtrav.train import load_model
-
         model, run, config = load_model(workdir)
         info = _features_metadata(run["data_dir"])
         enc = info["encoder"]

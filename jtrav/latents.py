@@ -10,15 +10,15 @@ stays a few seconds.
 
 
 import numpy as np
+from jtrav import evaluate as je
+from jtrav.models.decoder import sample_features
+from jtrav.train import load_model
 
 def track_features(workdir, *, split=None, max_pixels=2000, seed=0):
     """(features_NxC, slip_N) at up to max_pixels track pixels of the run's test split (seeded pick)."""
     import jax
     from flax import nnx
 
-    from jtrav import evaluate as je
-    from jtrav.models.decoder import sample_features
-    from jtrav.train import load_model
 
     model, run, config = load_model(workdir)
     source = je.eval_source(config, run, None)

@@ -60,6 +60,10 @@ import numpy as np
 
 from jtrav.errors import DataError
 from jtrav.rundir import FeaturesDir
+from input_pipeline import pipeline
+from input_pipeline import records
+from jtrav.metrics import spearman
+from jtrav.models.decoder import sample_features
 
 SPLITS = ("train", "calib", "test")
 UNSAFE_QUANTILE = 0.9
@@ -94,7 +98,6 @@ REAL_DATA = "real data: no truth (no truth class, no dense rows)"
 
 # ------------------------------------------------------------------------------------- reading
 def _ref_columns(metadata: dict, n_cols: int, meta_file) -> list[str]:
-    from input_pipeline import records
     names = metadata.get("ref_columns")
     if names is None:  # older datasets: the columns of that time, by count
         names = list(records.REF_COLUMNS[:n_cols])
@@ -150,7 +153,6 @@ def _sampler():
     import jax
     import jax.numpy as jnp
 
-    from jtrav.models.decoder import sample_features
 
     @jax.jit
     def sample(feats, uv, hw):
@@ -192,7 +194,6 @@ def read_split(data_dir, split: str, *, max_rows: int, seed: int = 0, batch_size
     "stored": {"track": n, "dense": n}, "examples", "sols", "all_slip" (every track pixel's slip)}."""
     from tqdm.auto import tqdm
 
-    from input_pipeline import pipeline
 
     loader = pipeline.make_loader(data_dir, split, batch_size=batch_size, seed=0, num_epochs=1, shuffle=False,
                                   shard_index=0, shard_count=1, max_sizes=dict(READ_SIZES),
@@ -273,7 +274,6 @@ def metrics_of(kind: str, y, s) -> dict:
     """The target's metrics of scores / predictions `s` against truth `y` (NaN where undefined)."""
     from sklearn.metrics import accuracy_score, average_precision_score, balanced_accuracy_score, roc_auc_score
 
-    from jtrav.metrics import spearman
 
     y, s = np.asarray(y), np.asarray(s)
     if kind == "binary":

@@ -49,6 +49,9 @@ from jtrav.evaluate.scoring import (DEFAULT_EVAL, PROTOCOL_METRICS, RANK_METRICS
 from jtrav.evaluate.report import (format_holdout_table, format_seeds_table, format_table, holdout_row, json_safe,
                                    seed_stat, summarize_seeds, write_seeds)
 from jtrav.rundir import FeaturesDir, Run
+from input_pipeline import m2020
+from input_pipeline import records, shard_reader
+from jtrav.train import load_model
 
 __all__ = ["DEFAULT_EVAL", "PROTOCOL_METRICS", "RANK_METRICS", "ROWS", "SETS", "compute_metrics", "eval_loader",
            "eval_source", "evaluate", "evaluate_seeds", "evaluation_tables", "features_for_raw", "format_holdout_table",
@@ -105,7 +108,6 @@ def train_class_table(source, split) -> dict | None:
     """Mean training slip per truth class over the stored track pixels of `split` (no features read)."""
     if source.kind == "fake":
         return None
-    from input_pipeline import records, shard_reader
 
     try:
         _, info = records.open_split(source.dir, split)
@@ -130,8 +132,6 @@ def train_class_table(source, split) -> dict | None:
 def _class_names(source) -> list | None:
     """Terrain class names of the raw sols the features came from (synthetic truth), if found."""
     try:
-        from input_pipeline import m2020
-
         for sol in m2020.open_dataset(FeaturesDir(str(source.dir)).raw_sols()).sols:
             if sol.truth is not None:
                 return list(sol.truth.class_names) or None
@@ -170,8 +170,6 @@ def evaluate(workdir, data_dir=None, *, out=None, progress=True, figures=True, p
     """Evaluate the run in `workdir` on `data_dir` (default: its own dataset; a features dataset, or
     a folder of raw sols whose features are then made with the run's encoder); writes metrics.json
     (and figures) into `out` (default: the workdir for its own data, else workdir/eval_<name>)."""
-    from jtrav.train import load_model
-
     workdir = pathlib.Path(workdir)
     model, run, config = load_model(workdir)
     name = None if data_dir is None else pathlib.Path(str(data_dir)).name

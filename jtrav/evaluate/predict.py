@@ -9,6 +9,7 @@ from flax import nnx
 from tqdm.auto import tqdm
 
 from jtrav.models.decoder import sample_features
+from input_pipeline import pipeline
 
 ROWS = ("track", "neg", "dense")  # the row axes of an example: track pixels, rock negatives, dense truth
 
@@ -31,7 +32,6 @@ def eval_loader(source, split, *, uncapped=True, max_sizes=None):
     """(loader, uncapped?) over one split, unshuffled: every stored row when the pipeline can."""
     if source.kind == "fake":
         return source.loader(split, seed=0, num_epochs=1, shuffle=False), True
-    from input_pipeline import pipeline
 
     # uncapped: every row axis at its largest stored size (None), masks not scored
     sizes = {"track": None, "seg": None, "neg": None, "dense": None, "mask": 1} if uncapped else dict(max_sizes or {})

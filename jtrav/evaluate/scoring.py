@@ -10,6 +10,7 @@ import numpy as np
 from jtrav import metrics as jm
 from jtrav import references as jr
 from jtrav.errors import DataError
+from jtrav.losses import traversability
 
 
 SETS = ("protocol", "slip", "rock_band")
@@ -20,8 +21,6 @@ DEFAULT_EVAL = {"rock_band_m": (3.0, 5.0), "n_boot": 1000, "boot_seed": 0, "q50_
 
 def hazard_labels(pred, slip_threshold):
     """(score_N, unsafe_N): driven pixels (unsafe if slip >= threshold), then every negative."""
-    from jtrav.losses import traversability
-
     score = np.concatenate([np.asarray(traversability(pred["q_track"])),
                             np.asarray(traversability(pred["q_neg"]))])
     unsafe = np.concatenate([pred["slip"] >= slip_threshold, np.ones(len(pred["q_neg"]), bool)])
@@ -118,8 +117,6 @@ def choose_direction(name, set_name, calib, prior_row, *, model_threshold):
 def evaluation_tables(test, calib, *, slip_threshold, threshold, ecfg=None, class_table=None, prior=None,
                       class_names=None) -> dict:
     """The reference, slip-only, range-band, bootstrap and calibration entries of metrics.json."""
-    from jtrav.losses import traversability
-
     ecfg = {**DEFAULT_EVAL, **dict(ecfg or {})}
     prior_rows = {(r["set"], r["predictor"]): r for r in (prior or {}).get("rows", []) or []}
     tp = pixel_table(test)
@@ -192,8 +189,6 @@ def evaluation_tables(test, calib, *, slip_threshold, threshold, ecfg=None, clas
 def protocol_scores(test, m) -> dict:
     """{predictor: (score_N oriented so high = unsafe, unsafe_N, alarm threshold or None)} on the test
     protocol pixels, for the ROC / PR figure; from the predictions and the metrics' rows."""
-    from jtrav.losses import traversability
-
     pix = pixel_table(test)
     sel, unsafe = label_sets(pix, slip_threshold=m["slip_unsafe_threshold"], rock_band_m=(0, 1))["protocol"]
     raw, _ = jr.raw_scores(pix, class_table=m.get("class_table"))
@@ -284,8 +279,6 @@ def compute_metrics(test, calib, *, slip_threshold, fallback_threshold=None, ecf
     `fallback_threshold` (an earlier evaluation's) serves when there is no calib split.
     `slip_threshold` must be the training split's cut (run.json), never one of these splits'.
     """
-    from jtrav.losses import traversability
-
     if calib is not None and calib["slip"].size:
         threshold = jm.threshold_for_max_f1(*hazard_labels(calib, slip_threshold))
         source = "calib"

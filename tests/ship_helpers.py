@@ -36,12 +36,18 @@ def export_random(out, *, with_encoder: bool = True, readout: str = "quantile", 
     resolution); returns the sidecar."""
     from jtrav.export import export_predictor
 
-    key = (bool(with_encoder), readout)
+    return _copy_exported((bool(with_encoder), readout), out, rad_per_pixel, lambda src: export_predictor(
+        random_predictor(readout=readout), src, with_encoder=with_encoder, input_hw=RAW_HW))
+
+
+def _copy_exported(key, out, rad_per_pixel, export):
+    """The model exported once per session under `key` (by `export(path)`), copied to `out` with its
+    sidecar, which gets `out`'s name and `rad_per_pixel` as the training resolution; the sidecar."""
     if key not in _EXPORTED:
         folder = pathlib.Path(tempfile.mkdtemp(prefix="jtrav_ship_"))
         atexit.register(shutil.rmtree, folder, True)
         src = folder / "m.onnx"
-        export_predictor(random_predictor(readout=readout), src, with_encoder=with_encoder, input_hw=RAW_HW)
+        export(src)
         _EXPORTED[key] = src
     src, out = _EXPORTED[key], pathlib.Path(out)
     shutil.copy(src, out)
@@ -80,16 +86,5 @@ def export_random_geometry(out, *, rad_per_pixel=None):
     """`random_geometry_predictor()` exported with its encoder to `out` (image, range, level in); the sidecar."""
     from jtrav.export import export_predictor
 
-    key = "geometry"
-    if key not in _EXPORTED:
-        folder = pathlib.Path(tempfile.mkdtemp(prefix="jtrav_ship_"))
-        atexit.register(shutil.rmtree, folder, True)
-        src = folder / "g.onnx"
-        export_predictor(random_geometry_predictor(), src, with_encoder=True)
-        _EXPORTED[key] = src
-    src, out = _EXPORTED[key], pathlib.Path(out)
-    shutil.copy(src, out)
-    side = json.loads(pathlib.Path(str(src) + ".json").read_text())
-    side.update(onnx=out.name, trained_rad_per_pixel=rad_per_pixel)
-    pathlib.Path(str(out) + ".json").write_text(json.dumps(side, indent=2, sort_keys=True) + "\n")
-    return side
+    return _copy_exported("geometry", out, rad_per_pixel,
+                          lambda src: export_predictor(random_geometry_predictor(), src, with_encoder=True))

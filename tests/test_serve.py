@@ -39,17 +39,22 @@ def backend(model_path):
     return OnnxBackend(model_path, threads=1)
 
 
-@pytest.fixture(scope="module")
-def server(backend):
+def _serving(backend, **kw):
+    """A HazardServer on a free port in a thread; shut down (and the thread gone) after the yield."""
     from jtrav.serve.server import HazardServer
 
-    srv = HazardServer(backend, port=0, max_connections=MAX_CONN, idle_timeout=IDLE_S, frame_timeout=FRAME_S)
+    srv = HazardServer(backend, port=0, idle_timeout=IDLE_S, frame_timeout=FRAME_S, **kw)
     t = threading.Thread(target=srv.serve_forever, daemon=True)
     t.start()
     yield srv
     srv.shutdown()
     t.join(timeout=30)
     assert not t.is_alive()
+
+
+@pytest.fixture(scope="module")
+def server(backend):
+    yield from _serving(backend, max_connections=MAX_CONN)
 
 
 def _direct(backend, img):
@@ -390,15 +395,7 @@ def geom_backend(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def geom_server(geom_backend):
-    from jtrav.serve.server import HazardServer
-
-    srv = HazardServer(geom_backend, port=0, idle_timeout=IDLE_S, frame_timeout=FRAME_S)
-    t = threading.Thread(target=srv.serve_forever, daemon=True)
-    t.start()
-    yield srv
-    srv.shutdown()
-    t.join(timeout=30)
-    assert not t.is_alive()
+    yield from _serving(geom_backend)
 
 
 def _range_and_attitude(seed):

@@ -364,7 +364,25 @@ def collect(tables, workdir, *, rows, seeds, chosen, cands, data, quick) -> dict
             "n_boot": ((first_m or {}).get("bootstrap") or {}).get("n_boot"),
             "config": str(pathlib.Path(tables.__file__).relative_to(ROOT)) if str(tables.__file__).startswith(str(ROOT))
             else str(tables.__file__)}
-    return {"sweep": meta, "rows": out_rows, "references": refs, "paper": getattr(tables, "PAPER", None)}
+    return {"sweep": meta, "rows": out_rows, "references": refs, "paper": getattr(tables, "PAPER", None),
+            "probes": probe_rows(data)}
+
+
+def probe_rows(data) -> dict | None:
+    """The probes of the sweep's features (`launch.py probe` writes FEATURES/probe.json), as reference
+    rows: per input set and probe, the test track and dense-truth numbers; None without probe.json."""
+    path = pathlib.Path(data) / "probe.json"
+    if not path.is_file():
+        return None
+    doc = json.loads(path.read_text())
+    rows = {}
+    for r in doc.get("results", []):
+        if not r.get("available") or not r.get("test"):
+            continue
+        row = rows.setdefault((r["input"], r["probe"]), {"input": r["input"], "probe": r["probe"]})
+        for metric, value in r["test"].items():
+            row[f"{r['target']}_{metric}"] = value
+    return {"file": _where(path), "encoder": doc.get("encoder"), "sizes": doc.get("sizes"), "rows": list(rows.values())}
 
 
 def _fmt(stat, with_ci=True) -> str:
@@ -442,6 +460,21 @@ def format_markdown(res, *, figure=None, keep="") -> str:
     lines.append("")
     table("Slip only (driven pixels: high slip against the rest; Spearman over pixels and over intervals)",
           "slip", list(SLIP), None)
+    probes = res.get("probes")
+    if probes and probes.get("rows"):
+        cols = (("track_unsafe_auroc", "track slip >= cut AUROC"), ("track_slip_spearman", "track Spearman"),
+                ("dense_unsafe_auroc", "dense AUROC"), ("dense_slip_spearman", "dense Spearman"))
+        lines.extend(["### What the same tokens carry (probes, references)", "",
+                      f"`python launch.py probe` on the sweep's features (`{probes['file']}`, encoder "
+                      f"`{probes.get('encoder')}`): probes fitted on train pixels, chosen on calib, scored on sampled "
+                      "test pixels (not every pixel, so beside the rows above, not equal to them); docs/evaluation.md "
+                      "says how to read them.", "",
+                      "| input | probe | " + " | ".join(c[1] for c in cols) + " |",
+                      "| --- | --- | " + " | ".join("---" for _ in cols) + " |"])
+        for r in probes["rows"]:
+            cells = ["n/a" if r.get(k) is None else f"{r[k]:.3f}" for k, _ in cols]
+            lines.append(f"| {r['input']} | {r['probe']} | " + " | ".join(cells) + " |")
+        lines.append("")
     table("Rocks against driven ground at the same stereo range (rock_band)", "rock_band", list(ROCK), None)
     lines.extend(["## Hyper-parameter selection", "",
                   "Every objective tried the same number of configurations, chosen on the calib sols only "

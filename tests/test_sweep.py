@@ -144,8 +144,25 @@ def test_the_paper_table_and_its_orderings_against_ours():
     res["references"] = []
     for r in res["rows"]:
         r.update(seeds=[0], tables=["I", "II"], calib_selection_scores=None, n_candidates=1, overrides=[], run_s=[])
+    res["probes"] = {"file": "f/probe.json", "encoder": "e", "rows": [
+        {"input": "features", "probe": "hgb", "track_unsafe_auroc": 0.75, "track_slip_spearman": 0.46}]}
     md = sweep.format_markdown(res)
+    assert "| features | hgb | 0.750 | 0.460 | n/a | n/a |" in md
     assert "| ours (full: L_rank + L_mask + L_MM) | 0.874 ± 0.003 |" in md and "| auroc | ours > castro > ours_no_mm > vstrong | castro > ours > ours_no_mm > vstrong | 5 of 6 |" in md
+
+
+def test_probe_rows_from_the_features_probe_file(tmp_path):
+    from jtrav import sweep
+
+    assert sweep.probe_rows(tmp_path) is None
+    doc = {"encoder": "e", "sizes": {}, "results": [
+        {"input": "features", "probe": "hgb", "target": "track_unsafe", "available": True, "test": {"auroc": 0.7, "ap": 0.2}},
+        {"input": "features", "probe": "hgb", "target": "track_slip", "available": True, "test": {"spearman": 0.4}},
+        {"input": "truth_class", "probe": "hgb", "target": "dense_slip", "available": False, "test": None}]}
+    (tmp_path / "probe.json").write_text(json.dumps(doc))
+    rows = sweep.probe_rows(tmp_path)["rows"]
+    assert rows == [{"input": "features", "probe": "hgb", "track_unsafe_auroc": 0.7, "track_unsafe_ap": 0.2,
+                     "track_slip_spearman": 0.4}]
 
 
 def test_the_sweep_makes_the_main_jobs_features(tmp_path, monkeypatch):

@@ -58,6 +58,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from train_bench import shape_sets  # noqa: E402
 
 from jtrav import losses as jl  # noqa: E402
+from jtrav import objectives, parallel  # noqa: E402
 from jtrav import train_step as ts  # noqa: E402
 from jtrav.fake_data import fake_batch  # noqa: E402
 from jtrav.models.decoder import interp_matrix  # noqa: E402
@@ -397,12 +398,12 @@ def check_equal(name, s, cfg, pure, graphdef, batch_np, tol, log):
     chk = []
     pt = stage1_loss(model, tb, check=chk, **kw)
     assert sum(chk) == 0, f"{name}: {sum(chk)} rank denominators need jtrav's second pass"
-    mesh = ts.make_mesh(1)
-    loss_fn = functools.partial(ts.stage1_loss, **kw)
+    mesh = parallel.make_mesh(1)
+    loss_fn = functools.partial(objectives.ours_loss, **kw)
     grad_fn = ts.make_grad_fn(graphdef, loss_fn, mesh)
     tx, sched = ts.make_optimizer(s1, steps=1000)
     state = ts.init_state_on(mesh, tx, {k: pure[k] for k in ("decoder", "proprio")}, {"head": pure["head"]})
-    jb = ts.shard_batch(batch_np, mesh)
+    jb = parallel.shard_batch(batch_np, mesh)
     grads, terms = grad_fn(state, jb, jax.random.key(0))
     for k in ("rank", "mask", "mm", "v2p", "p2v", "loss"):
         worst[f"stage1 {k}"] = rel(pt[k], terms[k])
@@ -441,18 +442,18 @@ def bench(name, s, cfg, *, steps, repeat, compile_, tol, log):
 
     s1, s2 = cfg.stage1, cfg.stage2
     kw = dict(temperature=s1.temperature, mm_logit_scale=s1.mm_logit_scale, w_mask=s1.w_mask, lambda_mm=s1.lambda_mm)
-    mesh = ts.make_mesh(1)
+    mesh = parallel.make_mesh(1)
     rng = jax.random.key(0)
     runners = {}
 
     # jtrav: stage 1 and stage 2 steps as train.py builds them
     tx1, sched1 = ts.make_optimizer(s1, steps=1000)
     st1 = ts.init_state_on(mesh, tx1, {k: pure[k] for k in ("decoder", "proprio")}, {"head": pure["head"]})
-    step1 = ts.make_train_step(graphdef, functools.partial(ts.stage1_loss, **kw), tx1, sched1, mesh)
+    step1 = ts.make_train_step(graphdef, functools.partial(objectives.ours_loss, **kw), tx1, sched1, mesh)
     tx2, sched2 = ts.make_optimizer(s2, steps=1000)
     st2 = ts.init_state_on(mesh, tx2, {"head": pure["head"]}, {k: pure[k] for k in ("decoder", "proprio")})
-    step2 = ts.make_train_step(graphdef, ts.stage2_loss, tx2, sched2, mesh)
-    jb = ts.shard_batch(batch_np, mesh)
+    step2 = ts.make_train_step(graphdef, objectives.quantile_fit, tx2, sched2, mesh)
+    jb = parallel.shard_batch(batch_np, mesh)
     box = {"s1": st1, "s2": st2}
 
     def jtrav1():
@@ -538,11 +539,11 @@ def breakdown(name, s, cfg, *, steps, log):
                                   f_mask_N=tm.reshape(-1), z_mask_S=b["seg_mask"].reshape(-1))[0]
 
     kw = dict(temperature=s1.temperature, mm_logit_scale=s1.mm_logit_scale, w_mask=s1.w_mask, lambda_mm=s1.lambda_mm)
-    mesh = ts.make_mesh(1)
+    mesh = parallel.make_mesh(1)
     tx, sched = ts.make_optimizer(s1, steps=1000)
     state = ts.init_state_on(mesh, tx, {k: pure[k] for k in ("decoder", "proprio")}, {"head": pure["head"]})
-    step = ts.make_train_step(graphdef, functools.partial(ts.stage1_loss, **kw), tx, sched, mesh)
-    jb = ts.shard_batch({k: np.asarray(v) for k, v in b.items()}, mesh)
+    step = ts.make_train_step(graphdef, functools.partial(objectives.ours_loss, **kw), tx, sched, mesh)
+    jb = parallel.shard_batch({k: np.asarray(v) for k, v in b.items()}, mesh)
     box = {"state": state}
 
     def run_step():

@@ -20,7 +20,7 @@ import numpy as np
 from flax import nnx
 from tqdm.auto import tqdm
 
-from jtrav import checkpoints, distributed, objectives
+from jtrav import checkpoints, distributed, objectives, parallel
 from jtrav import train_step as ts
 from jtrav.data import Source, dump_json
 from jtrav.errors import DataError
@@ -70,7 +70,7 @@ def run_stage(stage, *, graphdef, params, frozen, loss_fn, ocfg, loader, mesh, r
     bar = tqdm(total=steps, initial=start, desc=stage, disable=not progress, dynamic_ncols=True)
     try:
         for step in range(start, steps):
-            batch = ts.shard_batch(next(loader), mesh)
+            batch = parallel.shard_batch(next(loader), mesh)
             data_state = loader.get_state()  # position after this step's batch
             if step_fn is None:  # the first batch fixes the metrics' structure
                 step_fn, new_window = ts.make_logged_step(train_step, mesh, state, batch, rng)
@@ -144,7 +144,7 @@ def train(config, workdir, *, progress=True) -> dict:
     progress = progress and primary
     if primary:
         (workdir / "config.json").write_text(config.to_json_best_effort(indent=2) + "\n")
-    mesh = ts.make_mesh(config.num_devices or None)
+    mesh = parallel.make_mesh(config.num_devices or None)
     graphdef, pure = init_params(config.model, feat_dim=source.dim, psd_dim=source.num_freq,
                                  seed=config.seed)
     n_decoder = sum(int(x.size) for x in jax.tree.leaves(pure["decoder"]))

@@ -26,10 +26,8 @@ from flax import nnx
 from jax import lax
 
 from jtrav import parallel
-from jtrav.objectives import ours_loss as stage1_loss, quantile_fit as stage2_loss  # noqa: F401 (re-exported)
-from jtrav.parallel import AXIS, make_mesh, replicate, shard_batch  # noqa: F401 (re-exported)
+from jtrav.parallel import AXIS
 
-_global_mean, _gather = parallel.global_mean, parallel.gather  # old names, kept for callers
 
 
 def make_optimizer(ocfg, *, steps):

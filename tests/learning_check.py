@@ -20,6 +20,7 @@ import numpy as np
 from flax import nnx
 from sklearn.metrics import roc_auc_score
 
+from jtrav import objectives, parallel
 from jtrav import train_step as ts
 from jtrav.fake_data import fake_batch
 from jtrav.losses import traversability
@@ -48,12 +49,12 @@ def main():
     mcfg = ml_collections.ConfigDict(dict(width=32, depth=1, heads=2, mlp_ratio=2, out_dim=16, ref_grid=(6, 8),
                                           dropout=0.0, dtype="float32", proprio_hidden=16, head_hidden=32))
     graphdef, pure = init_params(mcfg, feat_dim=32, psd_dim=16, seed=0)
-    mesh = ts.make_mesh(1)
+    mesh = parallel.make_mesh(1)
     tx1, sched1 = optimizer(STEPS1)
     tx2, sched2 = optimizer(STEPS2)
-    loss1 = functools.partial(ts.stage1_loss, temperature=0.1, mm_logit_scale=10.0, w_mask=0.05, lambda_mm=1.0)
+    loss1 = functools.partial(objectives.ours_loss, temperature=0.1, mm_logit_scale=10.0, w_mask=0.05, lambda_mm=1.0)
     step1 = ts.make_train_step(graphdef, loss1, tx1, sched1, mesh)  # compiled once, used by both runs
-    step2 = ts.make_train_step(graphdef, ts.stage2_loss, tx2, sched2, mesh)
+    step2 = ts.make_train_step(graphdef, objectives.quantile_fit, tx2, sched2, mesh)
     rng = jax.random.key(0)
     held_out = batches("held_out", HELD_OUT)
     slip_held = np.concatenate([b["track_slip"][valid(b)] for b in held_out])
@@ -62,11 +63,11 @@ def main():
         train = batches("train", STEPS1, shuffle_slip=shuffle_slip)
         state = ts.init_state_on(mesh, tx1, {k: pure[k] for k in ("decoder", "proprio")}, {"head": pure["head"]})
         for b in train:
-            state, m1 = step1(state, ts.shard_batch(b, mesh), rng)
+            state, m1 = step1(state, parallel.shard_batch(b, mesh), rng)
         s1 = jax.device_get(state)
         state = ts.init_state_on(mesh, tx2, {"head": pure["head"]}, s1["params"])
         for b in batches("calib", STEPS2, shuffle_slip=shuffle_slip):
-            state, m2 = step2(state, ts.shard_batch(b, mesh), rng)
+            state, m2 = step2(state, parallel.shard_batch(b, mesh), rng)
         s2 = jax.device_get(state)
         model = nnx.merge(graphdef, {**s2["frozen"], **s2["params"]})
         q = np.concatenate([np.asarray(model.quantiles_at(jnp.asarray(b["feats"]), jnp.asarray(b["track_uv"]),

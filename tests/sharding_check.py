@@ -16,6 +16,7 @@ import numpy as np
 from flax import nnx
 
 from jtrav import losses
+from jtrav import objectives, parallel
 from jtrav import train_step as ts
 from jtrav.fake_data import fake_batch
 from jtrav.models.decoder import sample_features
@@ -71,7 +72,7 @@ def main():
     batch = fake_batch(np.random.default_rng(0), batch_size=8)
     batch["example_mask"][-1] = False  # a padding row must not count
     rng = jax.random.key(3)
-    loss_fn = functools.partial(ts.stage1_loss, **HP)
+    loss_fn = functools.partial(objectives.ours_loss, **HP)
     tx, sched = ts.make_optimizer(ocfg, steps=ocfg.steps)
     out = {"n_devices": jax.device_count()}
 
@@ -88,16 +89,16 @@ def main():
         out[f"grad_vs_1_{n}"] = max(jax.tree.leaves(jax.tree.map(rel_err, grads, grads_by_n[1])))
 
     for n in (1, 2):
-        mesh = ts.make_mesh(n)
+        mesh = parallel.make_mesh(n)
         state = ts.init_state_on(mesh, tx, params, frozen)
-        compare(n, *ts.make_grad_fn(graphdef, loss_fn, mesh)(state, ts.shard_batch(batch, mesh), rng))
+        compare(n, *ts.make_grad_fn(graphdef, loss_fn, mesh)(state, parallel.shard_batch(batch, mesh), rng))
 
     # 4 devices: the real step (its first call's gradients are compared too), compiled once,
     # donated state, the loss going down on one repeated batch.
-    mesh = ts.make_mesh(4)
+    mesh = parallel.make_mesh(4)
     step = ts.make_train_step(graphdef, loss_fn, tx, sched, mesh, return_grads=True)
     state = ts.init_state_on(mesh, tx, params, frozen)
-    sharded = ts.shard_batch(batch, mesh)
+    sharded = parallel.shard_batch(batch, mesh)
     first_params = jax.device_get(state["params"])
     losses_seen = []
     for i in range(6):

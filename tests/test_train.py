@@ -302,7 +302,7 @@ def _run_fake_stage(tmp_path, monkeypatch, *, log_every, ckpt_every, losses_by_s
     error = None
     try:
         jt.run_stage("stage1", graphdef=None, params={"w": jnp.ones(3)}, frozen={}, loss_fn=None,
-                     ocfg=config.stage1, loader=source.loader("train", seed=0), mesh=jt.ts.make_mesh(1),
+                     ocfg=config.stage1, loader=source.loader("train", seed=0), mesh=jt.parallel.make_mesh(1),
                      rng=jax.random.key(0), workdir=tmp_path, writer=writer, config=config, progress=False)
     except FloatingPointError as e:
         error = str(e)

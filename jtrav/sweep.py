@@ -27,14 +27,22 @@ import pathlib
 import subprocess
 import sys
 import time
+import warnings
 
 import numpy as np
 
 from input_pipeline import DEFAULT_ENCODER, DEFAULT_GEOMETRY
+from input_pipeline.features import build_features
+from jtrav import evaluate as je
+from jtrav import latents
+from jtrav import metrics as jm
 from jtrav import objectives  # the tables config imports it too: no extra cost
+from jtrav import train as jt
+from jtrav.configs import apply_overrides, load_config
 from jtrav.errors import ConfigError, ConfigFileError, UsageError
 from jtrav.files import git_commit
 from jtrav.sim.presets import FEATURES_IMAGE_SIZE
+from jtrav.sim.run import simulate
 from jtrav.rundir import FeaturesDir
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -90,17 +98,13 @@ def is_done(wd) -> bool:
 # --------------------------------------------------------------------------------- one run
 def _run_one(job: dict) -> dict:
     """Train (resuming) and evaluate one run in this process; writes DONE last."""
-    from jtrav.configs import apply_overrides, load_config
-    from jtrav.evaluate import evaluate
-    from jtrav.train import train
-
     t0 = time.time()
     wd = pathlib.Path(job["workdir"])
     config = apply_overrides(load_config(job["config"]), [
         f"--config.data.dir={job['data']}", f"--config.seed={job['seed']}", *job["overrides"]])
-    train(config, wd, progress=False)
+    jt.train(config, wd, progress=False)
     t_train = time.time() - t0
-    m = evaluate(wd, job["data"], out=wd, progress=False, figures=False, print_table=False)
+    m = je.evaluate(wd, job["data"], out=wd, progress=False, figures=False, print_table=False)
     done = {"row": job["row"], "candidate": job["candidate"], "seed": job["seed"], "overrides": job["overrides"],
             "train_s": t_train, "total_s": time.time() - t0, "auroc": m.get("auroc")}
     if job.get("select"):
@@ -113,13 +117,7 @@ def _run_one(job: dict) -> dict:
 
 def calib_auroc(wd) -> float:
     """Protocol AUROC of a run on its calib sols (the selection score: test sols never seen)."""
-    import warnings
-
-    from jtrav import evaluate as je
-    from jtrav import metrics as jm
-    from jtrav.train import load_model
-
-    model, run, config = load_model(wd)
+    model, run, config = jt.load_model(wd)
     source = je.eval_source(config, run, None)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", jm.DegenerateMetricWarning)
@@ -150,9 +148,6 @@ def _launch(job: dict, log) -> dict:
 def ensure_data(workdir, *, quick, data=None, workers=2, log=print) -> pathlib.Path:
     """The one features dataset of the sweep: --data, or the main job's data/default/features
     (made as the main job makes them when missing), or for --quick a ci world under W/data."""
-    from input_pipeline.features import build_features
-    from jtrav.sim.run import simulate
-
     if data is not None:
         data = pathlib.Path(data)
         if not (data / "metadata.json").is_file():
@@ -310,9 +305,7 @@ def _world(data) -> dict:
 
 def _stat(values, ci=None) -> dict:
     """evaluate's seed statistics of one metric, with the first seed's interval over test sols."""
-    from jtrav.evaluate import seed_stat
-
-    return {**seed_stat(values), "ci_first_seed": ci}
+    return {**je.seed_stat(values), "ci_first_seed": ci}
 
 
 def _find(m, set_name, predictor):
@@ -517,8 +510,6 @@ LATENT_ROWS = (("ours", "full method"), ("ours_no_mm", "lambda_MM = 0"))
 def latent_figure(res, workdir, out):
     """latents.png (and latents.json) in `out` from the first finished seed of each of LATENT_ROWS,
     like the paper's Fig. 5; its file name, or None when a row has no finished run."""
-    from jtrav import latents
-
     runs = []
     by_row = {r["row"]: r for r in res["rows"]}
     for row, title in LATENT_ROWS:

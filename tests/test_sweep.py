@@ -176,8 +176,9 @@ def test_the_sweep_makes_the_main_jobs_features(tmp_path, monkeypatch):
     from jtrav.sim.presets import FEATURES_IMAGE_SIZE
 
     calls = []
-    monkeypatch.setattr(run, "simulate", lambda world, preset, seed, **k: calls.append(("sim", world, preset, seed)))
-    monkeypatch.setattr(features, "build_features", lambda world, out, **k: calls.append(("features", out, k)))
+    monkeypatch.setattr(sweep, "simulate", lambda world, preset, seed, **k: calls.append(("sim", world, preset, seed)))
+    monkeypatch.setattr(sweep, "build_features", lambda world, out, **k: calls.append(("features", out, k)))
+    assert sweep.simulate.__module__ != run.__name__ and features.build_features is not sweep.build_features
     monkeypatch.setattr(sweep, "ROOT", tmp_path)
     assert sweep.ensure_data(tmp_path / "w", quick=False, log=lambda *a: None) == tmp_path / "data" / "default" / "features"
     (_, world, preset, seed), (_, out, k) = calls

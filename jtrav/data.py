@@ -10,7 +10,8 @@ import pathlib
 
 import jax
 
-from jtrav.errors import ConfigError, DataError, MissingFileError, read_json
+from jtrav.errors import ConfigError, DataError, MissingFileError
+from jtrav.rundir import FeaturesDir
 from jtrav.fake_data import FakeLoader
 
 
@@ -31,14 +32,13 @@ class Source:
             self.metadata = {"encoder": {"name": "fake"}, "sols": [], "splits": {}}
         elif self.kind == "tfds":
             self.dir = str(dcfg.dir)
-            meta_file = pathlib.Path(self.dir) / "metadata.json"
-            if not meta_file.is_file():
+            feats = FeaturesDir(self.dir)
+            meta_file = feats.metadata_file
+            if not feats.exists():
                 raise MissingFileError(f"config.data.dir: {meta_file} not found (make it with "
-                                        f"`python launch.py features`)")
+                                       f"`python launch.py features`)")
             # from the metadata, not a loader: a dataset to evaluate on may lack some splits
-            self.metadata = read_json(meta_file, "features metadata")  # damaged: a DataError naming the file
-            if not isinstance(self.metadata, dict):
-                raise DataError(f"{meta_file}: expected a JSON object, got {type(self.metadata).__name__}")
+            self.metadata = feats.metadata  # damaged: a DataError naming the file
             try:
                 self.grid = tuple(int(v) for v in self.metadata["grid"])
                 self.dim, self.num_freq = int(self.metadata["dim"]), int(self.metadata["F"])

@@ -51,7 +51,7 @@ from jtrav.evaluate.report import (format_holdout_table, format_seeds_table, for
 from jtrav.rundir import FeaturesDir, Run
 from input_pipeline import m2020
 from input_pipeline import records, shard_reader
-from jtrav.train import load_model
+from jtrav import train as jtrain
 
 __all__ = ["DEFAULT_EVAL", "PROTOCOL_METRICS", "RANK_METRICS", "ROWS", "SETS", "compute_metrics", "eval_loader",
            "eval_source", "evaluate", "evaluate_seeds", "evaluation_tables", "features_for_raw", "format_holdout_table",
@@ -171,7 +171,7 @@ def evaluate(workdir, data_dir=None, *, out=None, progress=True, figures=True, p
     a folder of raw sols whose features are then made with the run's encoder); writes metrics.json
     (and figures) into `out` (default: the workdir for its own data, else workdir/eval_<name>)."""
     workdir = pathlib.Path(workdir)
-    model, run, config = load_model(workdir)
+    model, run, config = jtrain.load_model(workdir)
     name = None if data_dir is None else pathlib.Path(str(data_dir)).name
     if data_dir is not None and data_dir != "fake" and is_raw_dataset(data_dir):
         data_dir = features_for_raw(workdir, run, data_dir, progress=progress)

@@ -36,6 +36,7 @@ from __future__ import annotations
 import functools
 
 import numpy as np
+from jtrav.deploy import frames
 
 NAME = "geom-v1"
 CHANNELS = ("slope_along", "slope_cross", "roughness", "step", "slope_along_3x3", "slope_cross_3x3",
@@ -85,8 +86,6 @@ def rays(model, hw: tuple[int, int], grid: tuple[int, int], k: int = K) -> tuple
 
 def level_rotation(quaternion) -> np.ndarray:
     """3 x 3 rotation rover frame -> level frame (roll and pitch removed, heading kept)."""
-    from jtrav.deploy import frames
-
     roll, pitch, _ = frames.quat_to_euler(np.asarray(quaternion, np.float64))
     return frames.euler_to_matrix(float(roll), float(pitch), 0.0).astype(np.float32)
 

@@ -21,6 +21,7 @@ import xxhash
 
 from input_pipeline import shard_reader
 from input_pipeline.shard_reader import uvarint as _varint
+from jtrav.errors import DataError, read_json
 
 DATASET_NAME = "jtrav_features"
 VERSION = "1.0.0"
@@ -155,8 +156,6 @@ def _write_metadata_digest(out: pathlib.Path) -> None:
 def check_metadata_digest(data_dir) -> None:
     """DataError naming the first metadata file that differs from `metadata_digest.json` (a dataset
     written before the digest existed has none: nothing to check)."""
-    from jtrav.errors import DataError, read_json
-
     data_dir = pathlib.Path(data_dir)
     digest = data_dir / METADATA_DIGEST
     if not digest.is_file():
@@ -173,8 +172,6 @@ def check_metadata_digest(data_dir) -> None:
 
 def _builder(data_dir: pathlib.Path):
     """The TFDS builder of a features folder; damaged TFDS metadata is a DataError naming the folder's files."""
-    from jtrav.errors import DataError, read_json
-
     check_metadata_digest(data_dir)
     for name in ("dataset_info.json", "features.json"):  # read first: TFDS's own errors name no file
         doc = read_json(data_dir / name, "TFDS metadata")

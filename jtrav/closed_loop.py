@@ -38,6 +38,7 @@ from jtrav.sim import planner as splanner
 from jtrav.sim import world as sworld
 from jtrav.sim.presets import get_config
 from jtrav.sim.terrain import make_terrain
+from input_pipeline import stereo
 
 MODES = ("geometry", "learned", "oracle")
 HIGH_SLIP = 0.2
@@ -361,7 +362,6 @@ def drive(mission: Mission, mode: str, params: costmap.Params, *, predictor=None
         raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
     if mode == "learned" and predictor is None:
         raise ValueError("mode 'learned' needs a predictor (jtrav.inference.Predictor)")
-    from input_pipeline import stereo
 
     if mode == "learned":
         params = params.for_learned()
@@ -507,8 +507,6 @@ def calibrate_learned(predictor, seed: int, indices, params: costmap.Params, *, 
             ok = np.isfinite(orc) & (rng_truth <= params.max_hazard_range_m)
             depth = None
             if getattr(predictor, "needs_range", False):
-                from input_pipeline import stereo
-
                 depth = stereo.stereo_range(left, right, left_m, right_m)
             learned.append(learned_hazard(predictor, left, depth, pose, left_m)[ok]), oracle.append(orc[ok])
     lh, oh = np.concatenate(learned), np.concatenate(oracle)

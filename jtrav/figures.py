@@ -15,6 +15,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from sklearn.metrics import precision_recall_curve, roc_curve  # noqa: E402
 from jtrav.rundir import FeaturesDir
+from input_pipeline import m2020
 
 
 def roc_pr(path, curves, *, title=""):
@@ -57,7 +58,6 @@ def roc_pr(path, curves, *, title=""):
 def _raw_image(source, ex):
     """The example's left NavCam image from the sols the features were made from, or None."""
     try:
-        from input_pipeline import m2020
         ds = m2020.open_dataset(FeaturesDir(str(source.dir)).raw_sols())
         sol = ds.sols[int(ex["sol_index"])]
         return sol.name, sol.frames[int(ex["frame_index"])].load_left()

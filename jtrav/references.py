@@ -23,6 +23,7 @@ without them has those references marked unavailable, with the reason.
 from __future__ import annotations
 
 import numpy as np
+from jtrav.metrics import Ranked
 
 TRIVIAL = ("row", "range", "brightness", "contrast")
 TRUTH = ("terrain_lookup", "pixel_oracle", "ceiling")
@@ -110,7 +111,5 @@ def filled(score_N, value: float) -> tuple[np.ndarray, int]:
 
 def orientation(score_N, unsafe_N) -> int:
     """+1 if high scores mean unsafe on these (calib) pixels, else -1: the side with AUROC >= 0.5."""
-    from jtrav.metrics import Ranked
-
     auroc = Ranked(score_N, unsafe_N).stats()[0]
     return -1 if np.isfinite(auroc) and auroc < 0.5 else 1

@@ -46,6 +46,7 @@ import numpy as np
 from jtrav.deploy import cahvore_math as cm
 from jtrav.deploy.cahvore_math import (CHI_ITERS, CHI_TOL, FALLBACK_ITERS, LINEARITY, THETA_ITERS,  # noqa: F401
                                        THETA_TOL, TYPES)
+from jtrav.deploy import pds4
 
 
 def _vec(name: str, value) -> np.ndarray:
@@ -149,8 +150,6 @@ class CameraModel:
     @classmethod
     def from_pds4_label(cls, path) -> "CameraModel":
         """The geom:CAHVORE_Model / CAHVOR_Model / CAHV_Model of a PDS4 label, its frame and image size."""
-        from jtrav.deploy import pds4
-
         d = pds4.camera_model_fields(path)
         try:
             return cls.from_dict(d)

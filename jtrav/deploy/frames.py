@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+from jtrav.deploy import pds4
 
 _ORTHO_TOL = 1e-6
 
@@ -191,8 +192,6 @@ def pose_from_pds4_label(path) -> Pose:
     (qcos, qsin1, qsin2, qsin3; rotation_direction Forward) rotates rover vectors into site.
     `frame` / `reference` are the label's identifiers (e.g. ROVER_NAV_FRAME_30_1344_4_..., SITE_FRAME_30).
     """
-    from jtrav.deploy import pds4
-
     for d in pds4.frame_definitions(path):
         if d["frame_type"] != "ROVER_NAV_FRAME" or not (d["reference"] or "").startswith("SITE_FRAME"):
             continue

@@ -32,6 +32,9 @@ import numpy as np
 
 from jtrav.errors import DataError
 from jtrav.realdata import geometry
+from input_pipeline.features import image_stats
+from jtrav import evaluate as je
+from jtrav import metrics as jm
 
 CLASSES = ("soil", "bedrock", "sand", "big_rock")
 SOIL, BEDROCK, SAND, BIG_ROCK = range(4)
@@ -232,8 +235,6 @@ def predict_tiled(predict, image_HxW, window_hw, *, batch: int = 8) -> np.ndarra
 
 def score_image(arrays: dict, *, predict, factor: float, window_hw, max_pixels: int | None, rng) -> dict:
     """Per scored pixel of one image (at the trained resolution): label, model hazard, references."""
-    from input_pipeline.features import image_stats
-
     img = geometry.resample_to(arrays["image"], factor=factor)
     lab = geometry.resample_to(arrays["label"], factor=factor, nearest=True)
     rov = geometry.resample_to(arrays["rover"].astype(np.uint8), factor=factor, nearest=True) > 0
@@ -314,8 +315,6 @@ def binned_bootstrap(score_N, unsafe_N, group_N, counts_BxG, *, bins: int = 2048
 def label_metrics(pix: dict, *, signs: dict | None = None, n_boot: int = 1000, seed: int = 0) -> dict:
     """AUROC / AP of each set in SETS and mean score per class, each with a 95% bootstrap interval
     over images, for the model and the references. `pix`: label_N, image_N and one score_N per predictor."""
-    from jtrav import metrics as jm
-
     signs = signs or {}
     label, image = np.asarray(pix["label"]).astype(np.int64), np.asarray(pix["image"])
     boot = jm.SolBootstrap(image, n_boot=n_boot, seed=seed)
@@ -449,7 +448,6 @@ def evaluate_ai4mars(workdir, data, predictor, *, mission: str = "msl", labels: 
     WORKDIR/eval_ai4mars_<mission>_<labels>)."""
     from tqdm import tqdm
 
-    from jtrav import evaluate as je
 
     folder, release = locate(data, mission)
     if print_table:

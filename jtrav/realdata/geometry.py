@@ -30,6 +30,7 @@ import numpy as np
 from jtrav.deploy.cahvore import CameraModel
 from jtrav.errors import MissingFileError
 from jtrav.rundir import FeaturesDir, Run
+from input_pipeline import m2020
 
 _M2020_LABEL_MODEL = pathlib.Path(__file__).resolve().parents[1] / "sim" / "data" / "m2020_navcam_left_sol629.json"
 
@@ -164,8 +165,6 @@ def resampled_model(model: CameraModel, factor) -> CameraModel:
 
 
 def _first_left_model(raw_dir: pathlib.Path) -> CameraModel:
-    from input_pipeline import m2020
-
     ds = m2020.open_dataset(raw_dir)
     for sol in ds.sols:
         if sol.frames:

@@ -23,6 +23,7 @@ from jtrav import files
 from jtrav.sim import camera, realism, render, world
 from jtrav.errors import DataError, UsageError
 from jtrav.sim.presets import get_config
+from jtrav.deploy import frames as fr
 
 
 def resolve_config(preset, sols=None):
@@ -131,7 +132,6 @@ def estimate(preset="full", seed=0, sols=None):
     el, az = 45.0, 120.0
     scene.set_sun(el, az, render.sun_vector_site(el, az))
     i = segs[0]["a"]
-    from jtrav.deploy import frames as fr
     R = fr.euler_to_matrix(ph["u"][i, 1], ph["u"][i, 2], ph["yaw"][i])
     t1 = time.perf_counter()
     left, right, rng_img, st = render.render_pair(scene, rays, R, ph["p_true"][i], render.sun_vector_site(el, az), el, cfg,

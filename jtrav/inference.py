@@ -16,6 +16,7 @@ import numpy as np
 from flax import nnx
 
 from input_pipeline import geometry
+from jtrav import objectives
 from jtrav.errors import MissingFileError
 from jtrav.files import git_commit
 from jtrav.rundir import FeaturesDir
@@ -85,7 +86,7 @@ class Predictor:
 
     @property
     def objective(self) -> str:
-        return str(self.config.get("objective", "ours")) if hasattr(self.config, "get") else "ours"
+        return objectives.name_of(self.config)  # the objectives registry owns the default
 
     @property
     def needs_range(self) -> bool:

@@ -170,7 +170,12 @@ def test_rank_padding_changes_neither_value_nor_gradient():
 def test_rank_gradient_matches_finite_differences():
     rng = np.random.default_rng(3)
     f, s, n = _rank_case(rng)
-    _, (gf, gn) = _value_and_grads(losses.rank_loss, f, s, n, argnums=(0, 2), temperature=T)
+    # its own compile, in float64 (a finite difference at eps 1e-6 needs it): not the cache the float32
+    # cases share; the dtype says which arithmetic ran
+    grad = jax.jit(jax.value_and_grad(losses.rank_loss, argnums=(0, 2)), static_argnames="temperature")
+    _, (gf, gn) = grad(jnp.asarray(f, jnp.float64), jnp.asarray(s, jnp.float64), jnp.asarray(n, jnp.float64),
+                       temperature=T)
+    assert gf.dtype == gn.dtype == jnp.float64
     eps = 1e-6
     for x, g in ((f, gf), (n, gn)):
         fd = np.zeros_like(x)

@@ -148,7 +148,9 @@ def test_rank_without_negative_rows_at_all():
 
 def _rank_case(rng):
     f, n = unit_rows(rng, 8, D), unit_rows(rng, 3, D)
-    s = np.array([0.1, 0.3, 0.3, 0.5, 0.2, 0.7, 0.3, 0.0])  # ties inside and across sides
+    # ties inside and across sides; multiples of 1/8, so that every |s_i - s_j| is exact and a tie is a
+    # tie however XLA orders the arithmetic (0.3 - 0.1 and 0.5 - 0.3 differ by an ulp in float64)
+    s = np.array([0.125, 0.375, 0.375, 0.625, 0.25, 0.875, 0.375, 0.0])
     return f, s, n
 
 

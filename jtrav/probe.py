@@ -112,7 +112,7 @@ def read_metadata(data_dir) -> dict:
     """metadata.json of a features dataset with its splits (`jtrav.rundir.FeaturesDir`); DataError
     naming the file and field when it is unusable."""
     feats = FeaturesDir(data_dir)
-    feats.splits  # noqa: B018  (checked: the probe reads every split)
+    feats.check_splits()          # the probe reads every split
     return feats.metadata
 
 

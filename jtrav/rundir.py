@@ -38,13 +38,18 @@ class FeaturesDir:
             raise DataError(f"{self.metadata_file}: expected a JSON object, got {type(meta).__name__}")
         return meta
 
-    @property
-    def splits(self) -> dict:
-        """metadata.json `splits`: split -> sol names."""
+    def check_splits(self) -> dict:
+        """metadata.json `splits` (split -> sol names); DataError naming the file and field when it is
+        not an object."""
         splits = self.metadata.get("splits")
         if not isinstance(splits, dict):
             raise DataError(f"{self.metadata_file}: field splits: expected an object split -> sol names, got {splits!r}")
         return splits
+
+    @property
+    def splits(self) -> dict:
+        """metadata.json `splits`: split -> sol names (checked)."""
+        return self.check_splits()
 
     @property
     def encoder(self) -> dict:
@@ -136,8 +141,12 @@ class Run:
 
     @property
     def features(self) -> FeaturesDir:
-        """The features dataset the run was trained on (run.json `data_dir`)."""
-        return FeaturesDir(self.info["data_dir"])
+        """The features dataset the run was trained on (run.json `data_dir`; only this field is read, so
+        a run.json that lacks another of `info`'s fields still names its features)."""
+        data = self._doc.get("data_dir")
+        if not isinstance(data, str) or not data:
+            raise DataError(f"{self.run_file}: field 'data_dir' is missing or not a path (got {data!r})")
+        return FeaturesDir(data)
 
     def raw_sols(self) -> pathlib.Path:
         """The raw sols behind the run's features (for the training camera and frames)."""

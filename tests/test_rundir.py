@@ -30,6 +30,13 @@ def test_a_run_folder(tmp_path):
         _run(tmp_path).config
     with pytest.raises(DataError, match="field 'data_dir' is 'fake'"):
         _run(tmp_path, data_dir="fake").raw_sols()
+    # the features folder is named by data_dir alone: a run.json lacking another field still names it
+    run = _run(tmp_path, dim=None)
+    with pytest.raises(DataError, match="field 'dim'"):
+        run.info
+    assert run.features.path == tmp_path / "feats"
+    with pytest.raises(DataError, match="field 'data_dir' is missing or not a path"):
+        _run(tmp_path, data_dir=None).features
 
 
 def test_a_features_folder_and_its_raw_sols(tmp_path):

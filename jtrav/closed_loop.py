@@ -19,6 +19,9 @@ Modes (paired: the same missions, the same render noise for the same cycle):
 - oracle: the truth vehicle-scale slip (`jtrav.sim.slip.vehicle_slip_toward`) of the ground each
   pixel sees, heading from the rover: an upper bound of what a hazard image can give.
 
+When every path the planner checked failed and the best of them failed only on unseen ground after
+a turn (`PlannerFault.look_turn`), the rover looks around: it turns in place that way and images
+again (a cycle that drives nothing; at most MAX_LOOKS_IN_ROW in a row, recorded in `looks`).
 A drive ends at the goal (within goal_tolerance_m), on a fault (planner faults MAX_GLOBAL_HAZARD,
 NO_PATH, NO_SAFE_PATH; SLIP_LIMIT when a step's mean slip exceeds the simulator's fault-protection
 limit), when stalled (no 0.5 m of progress in 8 cycles) or after max_cycles.
@@ -327,6 +330,8 @@ def execute(mission: Mission, x, y, yaw, turn, kappa, length_m):
                 mean_slip=float((seg_slip * ds).sum() / max(ds.sum(), 1e-9)))
 
 
+MAX_LOOKS_IN_ROW = 2              # look-arounds (turn in place, image again) before a planner fault stands
+
 VO_DRIFT_DEFAULT = (0.01, 0.02)   # drift rate range, fraction of distance driven (docs/deploy.md)
 
 
@@ -383,7 +388,8 @@ def drive(mission: Mission, mode: str, params: costmap.Params, *, predictor=None
     rec = dict(seed=mission.seed, mission=mission.index, region=mission.region, route=mission.route,
                family=mission.family, mode=mode,
                straight_m=straight, success=False, end="max_cycles", faults=[], path_m=0.0, time_s=0.0,
-               rock_contacts=[], min_clearance_m=np.inf, max_tilt_deg=0.0, cycles=0, plan_s=[], sense_s=[])
+               rock_contacts=[], min_clearance_m=np.inf, max_tilt_deg=0.0, cycles=0, plan_s=[], sense_s=[], looks=[])
+    looks_in_row = 0
     vo_rate, vo_dir = vo_drift_rate(mission, vo_drift) if vo_drift is not None else (0.0, 0.0)
     err = np.zeros(2)                        # believed - true position (SITE x, y)
     xy_all, slip_all, ds_all = [np.array([[x, y]])], [], []
@@ -422,9 +428,21 @@ def drive(mission: Mission, mode: str, params: costmap.Params, *, predictor=None
         try:
             choice = dplanner.plan(tree, (ex, ey, yaw), hm, cm, (gx, gy), params)
         except dplanner.PlannerFault as fault:
+            if fault.look_turn is not None and looks_in_row < MAX_LOOKS_IN_ROW:
+                # look-around: the best path failed only on unseen ground; turn in place toward it and image again
+                yaw += fault.look_turn
+                looks_in_row += 1
+                rec["looks"].append(dict(cycle=cycle, turn_deg=round(float(np.degrees(fault.look_turn)), 1), code=fault.code))
+                rec["time_s"] += abs(fault.look_turn) / TURN_RATE_RAD_S + cfg.drive.stop_s
+                rec["cycles"] = cycle + 1
+                if log:
+                    log(f"  {mode} cycle {cycle}: {fault.code} on unseen ground; look-around, turn "
+                        f"{np.degrees(fault.look_turn):+.0f} deg")
+                continue
             rec["faults"].append(dict(code=fault.code, cycle=cycle, x=x, y=y, message=str(fault)))
             rec["end"] = f"fault:{fault.code}"
             break
+        looks_in_row = 0
         rec["plan_s"].append(time.perf_counter() - t1)
         rec["sense_s"].append(t1 - t0)
         step = execute(mission, x, y, yaw, choice["turn"], float(choice["kappa"][0]), min(params.drive_step_m, dist))
@@ -478,15 +496,15 @@ def drive(mission: Mission, mode: str, params: costmap.Params, *, predictor=None
 
 
 def calibrate_learned(predictor, seed: int, indices, params: costmap.Params, *, length_m: float, preset="default",
-                      poses_per_mission: int = 4) -> dict:
+                      poses_per_mission: int = 4, families=("default",)) -> dict:
     """The learned_* hazard parameters by quantile mapping onto the oracle's, on tuning missions.
 
     On the stereo pairs taken along each mission's straight start-goal line (poses_per_mission
     of them), the pixels with a truth range within max_hazard_range_m pair the model's hazard with the
     oracle's slip; a learned threshold (or maximum) is the learned hazard at the quantile where the
     oracle's hazard reaches avg_hazard_cost_threshold (or max_global_avg_hazard), and the weight
-    is scaled so that both modes give the same cost at their maximum. Returns the three values and
-    the quantiles.
+    is scaled so that both modes give the same cost at their maximum. Missions of each of `families`
+    (a detour world the draws do not find is skipped). Returns the three values and the quantiles.
     """
     cfg = get_config(preset)
     cam = camera.from_config(cfg)
@@ -494,8 +512,14 @@ def calibrate_learned(predictor, seed: int, indices, params: costmap.Params, *, 
     rays = camera.pixel_rays(**cam)
     pixel_rad = float(1.0 / np.linalg.norm(np.cross(left_m.A, left_m.H)))
     learned, oracle = [], []
-    for i in indices:
-        m = make_mission(seed, i, length_m=length_m, preset=preset)
+    missions = []
+    for fam in families:
+        for i in indices:
+            try:
+                missions.append(make_mission(seed, i, length_m=length_m, preset=preset, family=fam))
+            except NoMission:
+                continue
+    for m in missions:
         x0, y0, yaw = m.start
         for f in np.linspace(0.0, 0.75, poses_per_mission):
             x, y = x0 + f * (m.goal[0] - x0), y0 + f * (m.goal[1] - y0)
@@ -519,7 +543,7 @@ def calibrate_learned(predictor, seed: int, indices, params: costmap.Params, *, 
     weight = params.avg_hazard_cost_weight * span_o / max(top - thr, 1e-9)
     return dict(learned_avg_hazard_cost_threshold=thr, learned_avg_hazard_cost_weight=float(weight),
                 learned_max_global_avg_hazard=top, quantile_threshold=q_thr, quantile_max=q_max, pixels=int(lh.size),
-                missions=list(indices), seed=int(seed))
+                missions=[dict(family=m.family, mission=m.index) for m in missions], seed=int(seed))
 
 
 # ---------------------------------------------------------------- summaries

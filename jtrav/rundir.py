@@ -98,6 +98,7 @@ class Run:
         self.path = pathlib.Path(path)
         self.run_file = self.path / "run.json"
         self.config_file = self.path / "config.json"
+        self.drive_params_file = self.path / "enav_params.json"     # `launch.py drive --calibrate` writes it
 
     def exists(self) -> bool:
         return self.run_file.is_file()

@@ -125,3 +125,30 @@ def test_max_global_hazard_fault():
         k = int(np.searchsorted(tree.s_S, PARAMS.drive_step_m))
         x, y, yaw = out["site"][min(k, len(out["site"]) - 1)]
     assert x > 7.0
+
+
+def _wedge_map(yaw_deg, hazard_fn, hm=None, box=(-8, 20, -14, 14)):
+    """Flat ground seen as a NavCam sees it: a +-45 deg wedge from 1 to 7 m about yaw_deg, plus the
+    ground under the rover (r < 1.5 m); hazard per point from hazard_fn."""
+    hm = hm or heightmap.HeightMap.covering(*box, cell_m=PARAMS.heightmap_cell_m)
+    X, Y = np.meshgrid(np.arange(box[0], box[1], 0.03), np.arange(box[2], box[3], 0.03), indexing="ij")
+    r, a = np.hypot(X, Y), (np.degrees(np.arctan2(Y, X)) - yaw_deg + 180) % 360 - 180
+    seen = ((r < 7) & (r > 1.0) & (np.abs(a) < 45)) | (r <= 1.5)
+    hm.add_points(np.stack([X[seen], Y[seen], np.zeros(seen.sum())], 1), hazard_fn(X, Y)[seen])
+    return hm
+
+
+def test_a_fault_on_unseen_ground_offers_a_look_around():
+    """Sand above max_global_avg_hazard fills the view ahead; the best path turns 90 deg onto ground the
+    cameras have not seen, so ACE cannot pass its committed metre. The fault says which way to look;
+    with that view added, the same plan passes, turning that way."""
+    sand = lambda X, Y: np.where((X > 1.2) & (X < 7) & (np.abs(Y) < 5), 0.9, 0.0)     # noqa: E731
+    hm = _wedge_map(0.0, sand)
+    tree = planner.build_tree(PARAMS)
+    with pytest.raises(planner.PlannerFault) as err:
+        planner.plan(tree, (0.0, 0.0, 0.0), hm, costmap.terrain_analysis(hm, PARAMS), (12.0, 0.0), PARAMS)
+    assert "unknown terrain" in str(err.value) and err.value.look_turn is not None
+    assert abs(np.degrees(err.value.look_turn)) == 90.0
+    hm = _wedge_map(np.degrees(err.value.look_turn), sand, hm)
+    out = planner.plan(tree, (0.0, 0.0, 0.0), hm, costmap.terrain_analysis(hm, PARAMS), (12.0, 0.0), PARAMS)
+    assert out["turn"] == err.value.look_turn

@@ -28,12 +28,29 @@ def test_drive_quick_geometry_and_oracle(tmp_path):
 
 
 def test_drive_learned_mode_with_a_trained_run(ci_run, tmp_path):
+    import shutil
+
+    from jtrav.deploy import costmap
     from jtrav.jobs import drive
 
-    assert drive.main(["--quick", "--worlds", "1", "--workdir", str(ci_run["run"]), "--out", str(tmp_path)]) == 0
+    run = tmp_path / "run"                       # a copy: calibration writes into the run's folder
+    shutil.copytree(ci_run["run"], run)
+    assert drive.main(["--quick", "--worlds", "1", "--workdir", str(run), "--out", str(tmp_path)]) == 0
     res = json.loads((tmp_path / "drive.json").read_text())
     assert [m["mode"] for m in res["missions"]] == ["geometry", "learned", "oracle"]
     assert res["predictor"]["encoder"].startswith("texture")
+    assert res["params_file"].endswith("jtrav/deploy/enav_params.json")
+    # --calibrate writes the run's own parameter file, and later drives with that run use it
+    assert drive.main(["--quick", "--calibrate", "--worlds", "1", "--workdir", str(run)]) == 0
+    own = json.loads((run / "enav_params.json").read_text())
+    p = costmap.load_params(run / "enav_params.json")
+    assert p.learned_avg_hazard_cost_threshold == own["learned_avg_hazard_cost_threshold"]
+    assert p.learned_max_global_avg_hazard > p.learned_avg_hazard_cost_threshold
+    assert p.max_tilt_deg == costmap.load_params().max_tilt_deg          # the other keys are the package's
+    assert drive.main(["--quick", "--worlds", "1", "--workdir", str(run), "--modes", "learned", "--out", str(tmp_path)]) == 0
+    res = json.loads((tmp_path / "drive.json").read_text())
+    assert res["params_file"] == str(run / "enav_params.json")
+    assert res["params"]["learned_avg_hazard_cost_weight"] == own["learned_avg_hazard_cost_weight"]
 
 
 @pytest.mark.parametrize("args, message", [

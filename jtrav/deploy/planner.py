@@ -43,11 +43,17 @@ STEP_LEAVE_TOL_M = 0.05             # a wheel leaving a step zone may come this 
 
 
 class PlannerFault(RuntimeError):
-    """The planner found no acceptable path; `code` is the fault's name (MAX_GLOBAL_HAZARD, NO_PATH, NO_SAFE_PATH)."""
+    """The planner found no acceptable path; `code` is the fault's name (MAX_GLOBAL_HAZARD, NO_PATH, NO_SAFE_PATH).
 
-    def __init__(self, code: str, message: str):
+    `look_turn`: after the ACE checks, the turn of the best-ranked path that failed only because
+    ground in its committed metre beyond the turn is unseen (None if none did): turning in place
+    that way and imaging again may show it (`jtrav.closed_loop` does, a look-around).
+    """
+
+    def __init__(self, code: str, message: str, look_turn: float | None = None):
         super().__init__(f"{code}: {message}")
         self.code = code
+        self.look_turn = look_turn
 
 
 @dataclasses.dataclass(frozen=True)
@@ -192,7 +198,8 @@ def check_path(maps: ace.AceMaps, site_Sx3, s_S, turn, params: Params) -> dict:
         return dict(ok=False, reason=f"{why} at s={s[k]:.1f} m", ace=res)
     blind = committed & ~res["known"]
     if blind.any():
-        return dict(ok=False, reason=f"unknown terrain at s={s[int(np.argmax(blind))]:.1f} m", ace=res)
+        s_blind = float(s[int(np.argmax(blind))])
+        return dict(ok=False, reason=f"unknown terrain at s={s_blind:.1f} m", ace=res, blind_s=s_blind)
     return dict(ok=True, reason="", ace=res)
 
 
@@ -213,17 +220,19 @@ def plan(tree: PathTree, pose_xyyaw, hm: HeightMap, cm: CostMap, goal_xy, params
     maps = ace.prepare(hm, params)
     order = np.argsort(total, kind="stable")
     n_fin = int(np.isfinite(total).sum())
-    checks = []
+    checks, look_turn = [], None
     for p in order[:min(int(params.max_ace_checks), n_fin)]:
         k = int(r["best_k"][p]) + 1
         c = check_path(maps, r["site"][p][:k], tree.s_S[:k], tree.turn_P[p], params)
         checks.append((int(p), c["reason"]))
+        if look_turn is None and c.get("blind_s", 0.0) > 0.0 and tree.turn_P[p] != 0.0:
+            look_turn = float(tree.turn_P[p])     # safe to turn (no known pose failed); unseen ground after it
         if c["ok"]:
             return dict(index=int(p), turn=float(tree.turn_P[p]), kappa=tree.kappa_Px2[p].copy(), site=r["site"][p][:k],
                         total=float(total[p]), rank=r, checks=checks, ctg=ctg)
     if r["cut_by_hazard"].any():
         raise PlannerFault("MAX_GLOBAL_HAZARD", f"the {len(checks)} best-ranked paths failed the ACE check "
                            f"(first: {checks[0][1]}) and {int(r['cut_by_hazard'].sum())} are cut by cells with average "
-                           f"hazard > max_global_avg_hazard = {params.max_global_avg_hazard}")
+                           f"hazard > max_global_avg_hazard = {params.max_global_avg_hazard}", look_turn)
     raise PlannerFault("NO_SAFE_PATH", f"the {len(checks)} best-ranked paths all failed the ACE check "
-                       f"(first: {checks[0][1]})")
+                       f"(first: {checks[0][1]})", look_turn)

@@ -26,7 +26,8 @@ def _parser():
     p.add_argument("--length", type=float, default=None, help="start-to-goal distance in metres (default 20; --quick 4)")
     p.add_argument("--modes", default=None, help="comma-separated subset of geometry,learned,oracle (default: all "
                                                    "three with --workdir, else geometry,oracle)")
-    p.add_argument("--params", default=None, help="ENav parameter file (default jtrav/deploy/enav_params.json)")
+    p.add_argument("--params", default=None, help="ENav parameter file (default: WORKDIR/enav_params.json when "
+                   "--calibrate wrote one for that run, else jtrav/deploy/enav_params.json)")
     p.add_argument("--out", default=None, help="output folder for drive.json (default WORKDIR/drive, or ./drive)")
     p.add_argument("--figure", default=None, help="also write the figure of the first mission's cost maps and paths here")
     p.add_argument("--family", default="default",
@@ -39,8 +40,9 @@ def _parser():
     p.add_argument("--quick", action="store_true", help="tiny missions (4 m): a smoke test")
     p.add_argument("--verbose", action="store_true", help="a line per planning cycle")
     p.add_argument("--calibrate", action="store_true",
-                   help="instead of driving: print the learned_* hazard parameters quantile-mapped onto the oracle's "
-                        "on these missions' images (run it on tuning seeds, then put the values in the parameter file)")
+                   help="instead of driving: the learned_* hazard parameters quantile-mapped onto the oracle's on these "
+                        "missions' images (--family's missions; run it on a tuning seed), printed and written with the "
+                        "other parameters to WORKDIR/enav_params.json, which later drives with this --workdir use")
     return p
 
 
@@ -73,10 +75,14 @@ def main(argv: list[str]) -> int:
     length = args.length if args.length is not None else (4.0 if args.quick else 20.0)
     if not (1.0 < length <= 60.0):
         raise UsageError(f"--length={length}: expected a distance in (1, 60] metres")
+    params_file = args.params
+    if params_file is None and args.workdir and not args.calibrate and Run(args.workdir).drive_params_file.is_file():
+        params_file = Run(args.workdir).drive_params_file        # the learned_* values calibrated for this run
     try:
-        params = costmap.load_params(args.params)
+        params = costmap.load_params(params_file)
     except ValueError as e:
         raise UsageError(f"--params: {e}") from None
+    print(f"parameters: {params_file or costmap.PARAMS_FILE}", flush=True)
     predictor = None
     if "learned" in modes:
         wd = pathlib.Path(args.workdir)
@@ -88,8 +94,20 @@ def main(argv: list[str]) -> int:
     if args.calibrate:
         if predictor is None:
             raise UsageError("--calibrate needs --workdir (a trained run)")
-        cal = cl.calibrate_learned(predictor, args.seed, range(args.first, args.first + args.worlds), params, length_m=length)
+        cal = cl.calibrate_learned(predictor, args.seed, range(args.first, args.first + args.worlds), params, length_m=length,
+                                   families=families)
         print(json.dumps(cal, indent=1))
+        dest = Run(args.workdir).drive_params_file
+        doc = {"_doc": f"ENav parameters for the run {args.workdir}: those of {params_file or costmap.PARAMS_FILE} with "
+                       f"the learned_* keys from `launch.py drive --calibrate` (seed {args.seed}, missions "
+                       f"{args.first}-{args.first + args.worlds - 1}, families {','.join(families)}, {cal['pixels']} pixels); "
+                       "docs/deploy.md describes every key",
+               **{k: v for k, v in vars(params).items()}}
+        doc.update({k: cal[k] for k in ("learned_avg_hazard_cost_threshold", "learned_avg_hazard_cost_weight",
+                                       "learned_max_global_avg_hazard")})
+        costmap.load_params(None, **{k: v for k, v in doc.items() if not k.startswith("_")})     # valid before written
+        dest.write_text(json.dumps(doc, indent=1) + "\n")
+        print(f"wrote {dest} (drives with --workdir {args.workdir} use it unless --params says otherwise)")
         return 0
     out = pathlib.Path(args.out) if args.out else (pathlib.Path(args.workdir) / "drive" if args.workdir else pathlib.Path("drive"))
     out.mkdir(parents=True, exist_ok=True)
@@ -134,7 +152,7 @@ def main(argv: list[str]) -> int:
     print(cl.format_missions(records))
     result = dict(seed=args.seed, first=args.first, worlds=args.worlds, length_m=length, modes=modes, preset=preset,
                   families=families, vo_drift=list(vo) if vo else None, summary_by_family=by_family, not_drawn=not_drawn,
-                  workdir=args.workdir, params=dict(vars(params)), params_file=str(args.params or "jtrav/deploy/enav_params.json"),
+                  workdir=args.workdir, params=dict(vars(params)), params_file=str(params_file or "jtrav/deploy/enav_params.json"),
                   wall_s=round(time.time() - t_start, 1), summary=summary, missions=records,
                   predictor=predictor.describe() if predictor is not None else None)
     (out / "drive.json").write_text(json.dumps(result, indent=1, default=float))

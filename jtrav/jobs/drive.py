@@ -98,11 +98,11 @@ def main(argv: list[str]) -> int:
                                    families=families)
         print(json.dumps(cal, indent=1))
         dest = Run(args.workdir).drive_params_file
-        doc = {"_doc": f"ENav parameters for the run {args.workdir}: those of {params_file or costmap.PARAMS_FILE} with "
+        doc = {"_doc": f"ENav parameters for the run {args.workdir}: those of {params_file or 'jtrav/deploy/enav_params.json'} with "
                        f"the learned_* keys from `launch.py drive --calibrate` (seed {args.seed}, missions "
                        f"{args.first}-{args.first + args.worlds - 1}, families {','.join(families)}, {cal['pixels']} pixels); "
                        "docs/deploy.md describes every key",
-               **{k: v for k, v in vars(params).items()}}
+               "_calibration": cal, **{k: v for k, v in vars(params).items()}}
         doc.update({k: cal[k] for k in ("learned_avg_hazard_cost_threshold", "learned_avg_hazard_cost_weight",
                                        "learned_max_global_avg_hazard")})
         costmap.load_params(None, **{k: v for k, v in doc.items() if not k.startswith("_")})     # valid before written

@@ -511,7 +511,7 @@ def calibrate_learned(predictor, seed: int, indices, params: costmap.Params, *, 
     left_m, right_m = camera.navcam_pair(**cam)
     rays = camera.pixel_rays(**cam)
     pixel_rad = float(1.0 / np.linalg.norm(np.cross(left_m.A, left_m.H)))
-    learned, oracle = [], []
+    learned, oracle, ranges = [], [], []
     missions = []
     for fam in families:
         for i in indices:
@@ -533,7 +533,8 @@ def calibrate_learned(predictor, seed: int, indices, params: costmap.Params, *, 
             if getattr(predictor, "needs_range", False):
                 depth = stereo.stereo_range(left, right, left_m, right_m)
             learned.append(learned_hazard(predictor, left, depth, pose, left_m)[ok]), oracle.append(orc[ok])
-    lh, oh = np.concatenate(learned), np.concatenate(oracle)
+            ranges.append(rng_truth[ok])
+    lh, oh, rh = np.concatenate(learned), np.concatenate(oracle), np.concatenate(ranges)
     q_thr = float((oh <= params.avg_hazard_cost_threshold).mean())
     q_max = float((oh <= params.max_global_avg_hazard).mean())
     thr, top = (float(np.quantile(lh, min(q, 1.0))) for q in (q_thr, q_max))
@@ -543,7 +544,46 @@ def calibrate_learned(predictor, seed: int, indices, params: costmap.Params, *, 
     weight = params.avg_hazard_cost_weight * span_o / max(top - thr, 1e-9)
     return dict(learned_avg_hazard_cost_threshold=thr, learned_avg_hazard_cost_weight=float(weight),
                 learned_max_global_avg_hazard=top, quantile_threshold=q_thr, quantile_max=q_max, pixels=int(lh.size),
-                missions=[dict(family=m.family, mission=m.index) for m in missions], seed=int(seed))
+                missions=[dict(family=m.family, mission=m.index) for m in missions], seed=int(seed),
+                agreement=hazard_agreement(lh, oh, rh, threshold=thr, top=top, params=params))
+
+
+def _auroc(score_N, positive_N) -> float:
+    """Area under the ROC curve by ranks (ties share their mean rank); NaN with one class only."""
+    from scipy import stats
+
+    n_pos = int(positive_N.sum())
+    n_neg = positive_N.size - n_pos
+    if n_pos == 0 or n_neg == 0:
+        return float("nan")
+    r = stats.rankdata(score_N)
+    return float((r[positive_N].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
+
+
+def hazard_agreement(learned_N, oracle_N, range_N, *, threshold, top, params: costmap.Params) -> dict:
+    """How the learned hazard's pixels agree with the oracle's (the truth slip they stand for), in range bands.
+
+    Per band (0-3 m, 3 m to max_hazard_range_m, and all): pixels, the share with oracle slip above
+    HIGH_SLIP, Spearman rho of learned against oracle, AUROC of the learned hazard for oracle >
+    HIGH_SLIP, and two checks of the calibration: of the pixels above HIGH_SLIP, the share the
+    learned hazard puts above its cost threshold (`threshold`), and of those above the oracle's
+    max_global_avg_hazard, the share it puts above its own (`top`). A link of the closed loop that
+    fails shows here: a hazard that does not rank slip (rho, AUROC) or a scale that does not reach
+    the cost (the shares)."""
+    from scipy import stats
+
+    out = {}
+    for name, lo, hi in (("0-3 m", 0.0, 3.0), (f"3-{params.max_hazard_range_m:g} m", 3.0, params.max_hazard_range_m),
+                         ("all", 0.0, np.inf)):
+        sel = (range_N >= lo) & (range_N < hi) if np.isfinite(hi) else np.ones(range_N.shape, bool)
+        lh, oh = learned_N[sel], oracle_N[sel]
+        high, top_o = oh > HIGH_SLIP, oh > params.max_global_avg_hazard
+        rho = float(stats.spearmanr(lh, oh)[0]) if lh.size > 2 and np.ptp(oh) > 0 else float("nan")
+        out[name] = dict(pixels=int(lh.size), high_share=float(high.mean()) if lh.size else float("nan"), rho=rho,
+                         auroc_high=_auroc(lh, high),
+                         high_above_threshold=float((lh[high] > threshold).mean()) if high.any() else float("nan"),
+                         top_above_top=float((lh[top_o] > top).mean()) if top_o.any() else float("nan"))
+    return out
 
 
 # ---------------------------------------------------------------- summaries

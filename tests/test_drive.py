@@ -151,3 +151,26 @@ def test_learned_hazard_feeds_a_geometry_run_the_stereo_range_and_attitude():
     assert seen["rng"] is depth and seen["cam"] == "camera"
     np.testing.assert_allclose(seen["q"], pose.quaternion)
     assert np.all(closed_loop.learned_hazard(Plain(), img, depth, pose, "camera") == 1)
+
+
+def test_hazard_agreement_against_sklearn_and_by_range():
+    from sklearn.metrics import roc_auc_score
+
+    from jtrav import closed_loop as cl
+    from jtrav.deploy import costmap
+
+    rng = np.random.default_rng(0)
+    oracle = rng.uniform(0, 0.6, 4000)
+    learned = np.round(oracle * 4 + rng.normal(0, 0.5, oracle.size), 1)      # ties on purpose
+    ranges = rng.uniform(0, 5, oracle.size)
+    assert abs(cl._auroc(learned, oracle > 0.2) - roc_auc_score(oracle > 0.2, learned)) < 1e-12
+    assert np.isnan(cl._auroc(learned, np.zeros(oracle.size, bool)))
+    params = costmap.load_params()
+    near = ranges < 3
+    learned[~near] = rng.permutation(learned[~near])          # far pixels carry nothing
+    a = cl.hazard_agreement(learned, oracle, ranges, threshold=0.5, top=2.0, params=params)
+    assert a["0-3 m"]["pixels"] == near.sum() and a["all"]["pixels"] == oracle.size
+    assert a["0-3 m"]["auroc_high"] > 0.8 and abs(a["3-5 m"]["auroc_high"] - 0.5) < 0.06
+    assert a["0-3 m"]["rho"] > 0.6 and abs(a["3-5 m"]["rho"]) < 0.06
+    high = near & (oracle > 0.2)
+    assert a["0-3 m"]["high_above_threshold"] == (learned[high] > 0.5).mean()

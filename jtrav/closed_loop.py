@@ -495,32 +495,17 @@ def drive(mission: Mission, mode: str, params: costmap.Params, *, predictor=None
     return rec
 
 
-def calibrate_learned(predictor, seed: int, indices, params: costmap.Params, *, length_m: float, preset="default",
-                      poses_per_mission: int = 4, families=("default",)) -> dict:
-    """The learned_* hazard parameters by quantile mapping onto the oracle's, on tuning missions.
-
-    On the stereo pairs taken along each mission's straight start-goal line (poses_per_mission
-    of them), the pixels with a truth range within max_hazard_range_m pair the model's hazard with the
-    oracle's slip; a learned threshold (or maximum) is the learned hazard at the quantile where the
-    oracle's hazard reaches avg_hazard_cost_threshold (or max_global_avg_hazard), and the weight
-    is scaled so that both modes give the same cost at their maximum. Missions of each of `families`
-    (a detour world the draws do not find is skipped). Returns the three values and the quantiles.
-    """
-    cfg = get_config(preset)
+def hazard_pixels(predictor, missions, params: costmap.Params, *, poses_per_mission: int = 4):
+    """(learned, oracle, truth range) of every pixel within max_hazard_range_m of the stereo pairs taken
+    along each mission's straight start-goal line (poses_per_mission of them, facing the goal)."""
+    cfg = missions[0].cfg
     cam = camera.from_config(cfg)
     left_m, right_m = camera.navcam_pair(**cam)
     rays = camera.pixel_rays(**cam)
     pixel_rad = float(1.0 / np.linalg.norm(np.cross(left_m.A, left_m.H)))
     learned, oracle, ranges = [], [], []
-    missions = []
-    for fam in families:
-        for i in indices:
-            try:
-                missions.append(make_mission(seed, i, length_m=length_m, preset=preset, family=fam))
-            except NoMission:
-                continue
     for m in missions:
-        x0, y0, yaw = m.start
+        x0, y0, _ = m.start
         for f in np.linspace(0.0, 0.75, poses_per_mission):
             x, y = x0 + f * (m.goal[0] - x0), y0 + f * (m.goal[1] - y0)
             yaw = float(np.arctan2(m.goal[1] - y, m.goal[0] - x))
@@ -534,7 +519,34 @@ def calibrate_learned(predictor, seed: int, indices, params: costmap.Params, *, 
                 depth = stereo.stereo_range(left, right, left_m, right_m)
             learned.append(learned_hazard(predictor, left, depth, pose, left_m)[ok]), oracle.append(orc[ok])
             ranges.append(rng_truth[ok])
-    lh, oh, rh = np.concatenate(learned), np.concatenate(oracle), np.concatenate(ranges)
+    return np.concatenate(learned), np.concatenate(oracle), np.concatenate(ranges)
+
+
+def draw_missions(seed: int, indices, *, length_m: float, preset="default", families=("default",)) -> list:
+    """The missions of each family at `indices` (a detour world the draws do not find is left out)."""
+    out = []
+    for fam in families:
+        for i in indices:
+            try:
+                out.append(make_mission(seed, i, length_m=length_m, preset=preset, family=fam))
+            except NoMission:
+                continue
+    return out
+
+
+def calibrate_learned(predictor, seed: int, indices, params: costmap.Params, *, length_m: float, preset="default",
+                      poses_per_mission: int = 4, families=("default",)) -> dict:
+    """The learned_* hazard parameters by quantile mapping onto the oracle's, on tuning missions.
+
+    On the pixels of `hazard_pixels` (stereo pairs along each mission's start-goal line, within
+    max_hazard_range_m), a learned threshold (or maximum) is the learned hazard at the quantile where the
+    oracle's hazard reaches avg_hazard_cost_threshold (or max_global_avg_hazard), and the weight
+    is scaled so that both modes give the same cost at their maximum. Missions of each of `families`
+    (a detour world the draws do not find is skipped). Returns the three values, the quantiles and
+    the pixels' agreement (`hazard_agreement`).
+    """
+    missions = draw_missions(seed, indices, length_m=length_m, preset=preset, families=families)
+    lh, oh, rh = hazard_pixels(predictor, missions, params, poses_per_mission=poses_per_mission)
     q_thr = float((oh <= params.avg_hazard_cost_threshold).mean())
     q_max = float((oh <= params.max_global_avg_hazard).mean())
     thr, top = (float(np.quantile(lh, min(q, 1.0))) for q in (q_thr, q_max))

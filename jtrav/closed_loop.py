@@ -495,9 +495,11 @@ def drive(mission: Mission, mode: str, params: costmap.Params, *, predictor=None
     return rec
 
 
-def hazard_pixels(predictor, missions, params: costmap.Params, *, poses_per_mission: int = 4):
+def hazard_pixels(predictor, missions, params: costmap.Params, *, poses_per_mission: int = 4, parts=False):
     """(learned, oracle, truth range) of every pixel within max_hazard_range_m of the stereo pairs taken
-    along each mission's straight start-goal line (poses_per_mission of them, facing the goal)."""
+    along each mission's straight start-goal line (poses_per_mission of them, facing the goal).
+    parts: learned is N x 3, the hazard and the two parts of the quantile readout it is the larger
+    of, q50 and q90 - q10 (`jtrav.losses.traversability`)."""
     cfg = missions[0].cfg
     cam = camera.from_config(cfg)
     left_m, right_m = camera.navcam_pair(**cam)
@@ -517,7 +519,12 @@ def hazard_pixels(predictor, missions, params: costmap.Params, *, poses_per_miss
             depth = None
             if getattr(predictor, "needs_range", False):
                 depth = stereo.stereo_range(left, right, left_m, right_m)
-            learned.append(learned_hazard(predictor, left, depth, pose, left_m)[ok]), oracle.append(orc[ok])
+            h = learned_hazard(predictor, left, depth, pose, left_m)[ok]
+            if parts:
+                q = predictor(left, depth, quaternion=pose.quaternion, camera_model=left_m, output="quantiles")[ok] \
+                    if getattr(predictor, "needs_range", False) else predictor(left, output="quantiles")[ok]
+                h = np.stack([h, q[:, 1], q[:, 2] - q[:, 0]], 1)
+            learned.append(h), oracle.append(orc[ok])
             ranges.append(rng_truth[ok])
     return np.concatenate(learned), np.concatenate(oracle), np.concatenate(ranges)
 
@@ -558,6 +565,26 @@ def calibrate_learned(predictor, seed: int, indices, params: costmap.Params, *, 
                 learned_max_global_avg_hazard=top, quantile_threshold=q_thr, quantile_max=q_max, pixels=int(lh.size),
                 missions=[dict(family=m.family, mission=m.index) for m in missions], seed=int(seed),
                 agreement=hazard_agreement(lh, oh, rh, threshold=thr, top=top, params=params))
+
+
+def readout_agreement(predictor, missions, params: costmap.Params, *, poses_per_mission: int = 4) -> dict:
+    """`hazard_agreement` of the learned hazard and, apart, of its q50 and q90 - q10, on `hazard_pixels`;
+    the hazard's with the parameters' learned_* threshold and maximum."""
+    lh, oh, rh = hazard_pixels(predictor, missions, params, poses_per_mission=poses_per_mission, parts=True)
+    out = dict(missions=[dict(family=m.family, mission=m.index, seed=m.seed) for m in missions], pixels=int(len(oh)),
+               share_hazard_is_q50=float(np.mean(lh[:, 0] == lh[:, 1])))
+    for k, name in enumerate(("hazard", "q50", "q90-q10")):
+        thr, top = ((params.learned_avg_hazard_cost_threshold, params.learned_max_global_avg_hazard) if k == 0
+                    else (np.inf, np.inf))
+        a = hazard_agreement(lh[:, k], oh, rh, threshold=thr, top=top, params=params)
+        if k:        # the calibration shares say nothing of a part
+            for band in a.values():
+                del band["high_above_threshold"], band["top_above_top"]
+        out[name] = a
+    for name, sel in (("at_slip_above_0.2", oh > HIGH_SLIP), ("at_slip_below_0.05", oh < 0.05)):
+        out[f"hazard_quantiles_{name}"] = ({str(q): float(np.quantile(lh[sel, 0], q)) for q in (0.1, 0.5, 0.9)}
+                                           if sel.any() else None)
+    return out
 
 
 def _auroc(score_N, positive_N) -> float:

@@ -135,11 +135,23 @@ class Predictor:
             return nnx.merge(graphdef, params).hazard_image(feats, out_hw)[0]
         return fn
 
-    def __call__(self, images, range_image=None, *, quaternion=None, camera_model=None) -> np.ndarray:
+    @functools.cached_property
+    def _quantiles_from_feats(self):
+        graphdef = self.graphdef
+
+        @functools.partial(jax.jit, static_argnums=2)
+        def fn(params, feats, out_hw):
+            return nnx.merge(graphdef, params).hazard_image(feats, out_hw)[1]
+        return fn
+
+    def __call__(self, images, range_image=None, *, quaternion=None, camera_model=None, output="hazard") -> np.ndarray:
         """Hazard of images (H x W or B x H x W). A geometry run also needs `range_image` (the frame's
         stereo range in metres, same pixel size, NaN or <= 0 where stereo has none) and the rover's
         attitude `quaternion` (w, x, y, z; or B x 4; roll and pitch are used; default level);
-        `camera_model`: the left camera of these frames when it is not the training camera."""
+        `camera_model`: the left camera of these frames when it is not the training camera.
+        output="quantiles": the readout's (q10, q50, q90) instead (... x 3), from which the hazard is made."""
+        if output not in ("hazard", "quantiles"):
+            raise ValueError(f"output must be 'hazard' or 'quantiles', got {output!r}")
         x = np.asarray(images)
         single = x.ndim == 2
         if single:
@@ -160,8 +172,8 @@ class Predictor:
             lev = np.stack([geometry.level_rotation(qq) for qq in q])
             g = geometry.tokens(geometry.sample_range(r, self.encoder.grid), o, d, lev, grid=self.encoder.grid)
             feats = np.concatenate([np.asarray(feats, np.float32), g], axis=-1)
-        haz = self._hazard_from_feats(self.params, jnp.asarray(feats), tuple(int(v) for v in x.shape[1:3]))
-        haz = np.asarray(haz, np.float32)
+        fn = self._hazard_from_feats if output == "hazard" else self._quantiles_from_feats
+        haz = np.asarray(fn(self.params, jnp.asarray(feats), tuple(int(v) for v in x.shape[1:3])), np.float32)
         return haz[0] if single else haz
 
     def describe(self) -> dict:

@@ -53,6 +53,27 @@ def test_drive_learned_mode_with_a_trained_run(ci_run, tmp_path):
     assert res["params"]["learned_avg_hazard_cost_weight"] == own["learned_avg_hazard_cost_weight"]
 
 
+def test_agreement_reports_the_hazard_and_its_two_parts(ci_run, capsys):
+    from jtrav import losses
+    from jtrav.inference import Predictor
+    from jtrav.jobs import drive
+
+    pred = Predictor.from_workdir(ci_run["run"])
+    img = np.random.default_rng(0).integers(0, 255, (120, 160), dtype=np.uint8)
+    q = pred(img, output="quantiles")
+    assert q.shape == (120, 160, 3)
+    np.testing.assert_allclose(pred(img), np.asarray(losses.traversability(q.reshape(-1, 3))).reshape(120, 160),
+                               rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="output must be"):
+        pred(img, output="q50")
+    assert drive.main(["--quick", "--agreement", "--worlds", "1", "--workdir", str(ci_run["run"])]) == 0
+    out = json.loads(capsys.readouterr().out.split("\n", 1)[1])          # after the "parameters:" line
+    assert out["pixels"] > 1000 and 0.0 <= out["share_hazard_is_q50"] <= 1.0
+    for part in ("hazard", "q50", "q90-q10"):
+        assert set(out[part]) == {"0-3 m", "3-5 m", "all"} and out[part]["all"]["pixels"] == out["pixels"]
+    assert "high_above_threshold" in out["hazard"]["all"] and "high_above_threshold" not in out["q50"]["all"]
+
+
 @pytest.mark.parametrize("args, message", [
     (["--modes", "geometry,fast"], "--modes: unknown mode 'fast'"),
     (["--modes", "learned"], "the learned mode needs --workdir"),

@@ -43,6 +43,10 @@ def _parser():
                    help="instead of driving: the learned_* hazard parameters quantile-mapped onto the oracle's on these "
                         "missions' images (--family's missions; run it on a tuning seed), printed and written with the "
                         "other parameters to WORKDIR/enav_params.json, which later drives with this --workdir use")
+    p.add_argument("--agreement", action="store_true",
+                   help="instead of driving: print how the learned hazard, and apart its q50 and q90 - q10, agree with "
+                        "the oracle's slip pixel by pixel on images along these missions' start-goal lines (rho, "
+                        "AUROC for slip > 0.2, by range; the hazard's cost threshold and maximum from the parameters)")
     return p
 
 
@@ -91,6 +95,13 @@ def main(argv: list[str]) -> int:
             return 1
         from jtrav.inference import Predictor
         predictor = Predictor.from_workdir(wd)
+    if args.agreement:
+        if predictor is None:
+            raise UsageError("--agreement needs --workdir (a trained run)")
+        missions = cl.draw_missions(args.seed, range(args.first, args.first + args.worlds), length_m=length,
+                                    families=families)
+        print(json.dumps(cl.readout_agreement(predictor, missions, params), indent=1))
+        return 0
     if args.calibrate:
         if predictor is None:
             raise UsageError("--calibrate needs --workdir (a trained run)")

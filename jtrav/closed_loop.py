@@ -274,6 +274,29 @@ def footprint_fill_points(hm: heightmap.HeightMap, wheel_pts_Px3, x, y, radius_m
     return np.stack([gx, gy, coef[0] + coef[1] * (gx - x) + coef[2] * (gy - y)], 1)
 
 
+LEARNED_HAZARDS = ("hazard", "q50")
+
+
+class MedianSlip:
+    """A Predictor whose hazard is its quantile readout's q50 (the predicted median slip) instead of the
+    readout's max(q90 - q10, q50): `launch.py drive --learned-hazard q50`. The uncertainty term q90 - q10
+    carried next to no slip on the tuning seed's detour images (`drive --agreement`, docs/deploy.md)."""
+
+    kind = "q50"
+
+    def __init__(self, predictor):
+        self.predictor = predictor
+        self.needs_range = getattr(predictor, "needs_range", False)
+
+    def __call__(self, images, range_image=None, **kw):
+        if kw.get("output", "hazard") != "hazard":
+            return self.predictor(images, range_image, **kw)
+        return self.predictor(images, range_image, **kw, output="quantiles")[..., 1]
+
+    def describe(self) -> dict:
+        return {**self.predictor.describe(), "hazard": "q50"}
+
+
 def learned_hazard(predictor, left, depth_HxW, pose: frames.Pose, left_m) -> np.ndarray:
     """The trained run's hazard of the left image; a run on stereo geometry channels also gets the
     frame's stereo range (the one the maps use) and the rover's attitude, as the features job fed it."""

@@ -103,6 +103,11 @@ class Run:
     def exists(self) -> bool:
         return self.run_file.is_file()
 
+    def drive_params(self, hazard: str = "hazard"):
+        """The run's own ENav parameter file for a learned hazard kind (`launch.py drive --learned-hazard`):
+        enav_params.json for the readout's hazard, enav_params.<kind>.json for another."""
+        return self.drive_params_file if hazard == "hazard" else self.path / f"enav_params.{hazard}.json"
+
     @functools.cached_property
     def _doc(self) -> dict:
         if not self.run_file.is_file():

@@ -66,6 +66,11 @@ def test_agreement_reports_the_hazard_and_its_two_parts(ci_run, capsys):
                                rtol=1e-5, atol=1e-6)
     with pytest.raises(ValueError, match="output must be"):
         pred(img, output="q50")
+    from jtrav import closed_loop as cl
+
+    med = cl.MedianSlip(pred)                    # drive --learned-hazard q50
+    np.testing.assert_array_equal(med(img), q[..., 1])
+    assert med.needs_range == pred.needs_range and med.describe()["hazard"] == "q50"
     assert drive.main(["--quick", "--agreement", "--worlds", "1", "--workdir", str(ci_run["run"])]) == 0
     out = json.loads(capsys.readouterr().out.split("\n", 1)[1])          # after the "parameters:" line
     assert out["pixels"] > 1000 and 0.0 <= out["share_hazard_is_q50"] <= 1.0

@@ -43,6 +43,10 @@ def _parser():
                    help="instead of driving: the learned_* hazard parameters quantile-mapped onto the oracle's on these "
                         "missions' images (--family's missions; run it on a tuning seed), printed and written with the "
                         "other parameters to WORKDIR/enav_params.json, which later drives with this --workdir use")
+    p.add_argument("--learned-hazard", default="hazard", choices=("hazard", "q50"),
+                   help="the learned mode's hazard image: the run's readout (hazard, the default: max(q90 - q10, q50) "
+                        "for a quantile run) or its q50, the predicted median slip; each has its own calibration "
+                        "(--calibrate writes WORKDIR/enav_params.json, or enav_params.q50.json)")
     p.add_argument("--agreement", action="store_true",
                    help="instead of driving: print how the learned hazard, and apart its q50 and q90 - q10, agree with "
                         "the oracle's slip pixel by pixel on images along these missions' start-goal lines (rho, "
@@ -80,8 +84,9 @@ def main(argv: list[str]) -> int:
     if not (1.0 < length <= 60.0):
         raise UsageError(f"--length={length}: expected a distance in (1, 60] metres")
     params_file = args.params
-    if params_file is None and args.workdir and not args.calibrate and Run(args.workdir).drive_params_file.is_file():
-        params_file = Run(args.workdir).drive_params_file        # the learned_* values calibrated for this run
+    own = Run(args.workdir).drive_params(args.learned_hazard) if args.workdir else None
+    if params_file is None and own is not None and not args.calibrate and own.is_file():
+        params_file = own                                          # the learned_* values calibrated for this run
     try:
         params = costmap.load_params(params_file)
     except ValueError as e:
@@ -95,6 +100,11 @@ def main(argv: list[str]) -> int:
             return 1
         from jtrav.inference import Predictor
         predictor = Predictor.from_workdir(wd)
+        if args.learned_hazard == "q50":
+            if predictor.run.get("readout") != "quantile":
+                raise UsageError(f"--learned-hazard q50: the run {wd} has the {predictor.run.get('readout')!r} readout, "
+                                 "not quantiles")
+            predictor = cl.MedianSlip(predictor)
     if args.agreement:
         if predictor is None:
             raise UsageError("--agreement needs --workdir (a trained run)")
@@ -108,17 +118,19 @@ def main(argv: list[str]) -> int:
         cal = cl.calibrate_learned(predictor, args.seed, range(args.first, args.first + args.worlds), params, length_m=length,
                                    families=families)
         print(json.dumps(cal, indent=1))
-        dest = Run(args.workdir).drive_params_file
+        dest = own
         doc = {"_doc": f"ENav parameters for the run {args.workdir}: those of {params_file or 'jtrav/deploy/enav_params.json'} with "
                        f"the learned_* keys from `launch.py drive --calibrate` (seed {args.seed}, missions "
-                       f"{args.first}-{args.first + args.worlds - 1}, families {','.join(families)}, {cal['pixels']} pixels); "
+                       f"{args.first}-{args.first + args.worlds - 1}, families {','.join(families)}, {cal['pixels']} pixels, "
+                       f"learned hazard {args.learned_hazard}); "
                        "docs/deploy.md describes every key",
                "_calibration": cal, **{k: v for k, v in vars(params).items()}}
         doc.update({k: cal[k] for k in ("learned_avg_hazard_cost_threshold", "learned_avg_hazard_cost_weight",
                                        "learned_max_global_avg_hazard")})
         costmap.load_params(None, **{k: v for k, v in doc.items() if not k.startswith("_")})     # valid before written
         dest.write_text(json.dumps(doc, indent=1) + "\n")
-        print(f"wrote {dest} (drives with --workdir {args.workdir} use it unless --params says otherwise)")
+        extra = "" if args.learned_hazard == "hazard" else f" --learned-hazard {args.learned_hazard}"
+        print(f"wrote {dest} (drives with --workdir {args.workdir}{extra} use it unless --params says otherwise)")
         return 0
     out = pathlib.Path(args.out) if args.out else (pathlib.Path(args.workdir) / "drive" if args.workdir else pathlib.Path("drive"))
     out.mkdir(parents=True, exist_ok=True)

@@ -127,21 +127,13 @@ class Predictor:
         return model.hazard_image(feats, tuple(images_BxHxW.shape[1:3]))[0]
 
     @functools.cached_property
-    def _hazard_from_feats(self):
+    def _from_feats(self):
+        """jit(params, feats, out_hw, part): hazard_image's part 0 (the hazard) or 1 (the quantiles)."""
         graphdef = self.graphdef
 
-        @functools.partial(jax.jit, static_argnums=2)
-        def fn(params, feats, out_hw):
-            return nnx.merge(graphdef, params).hazard_image(feats, out_hw)[0]
-        return fn
-
-    @functools.cached_property
-    def _quantiles_from_feats(self):
-        graphdef = self.graphdef
-
-        @functools.partial(jax.jit, static_argnums=2)
-        def fn(params, feats, out_hw):
-            return nnx.merge(graphdef, params).hazard_image(feats, out_hw)[1]
+        @functools.partial(jax.jit, static_argnums=(2, 3))
+        def fn(params, feats, out_hw, part):
+            return nnx.merge(graphdef, params).hazard_image(feats, out_hw)[part]
         return fn
 
     def __call__(self, images, range_image=None, *, quaternion=None, camera_model=None, output="hazard") -> np.ndarray:
@@ -172,8 +164,8 @@ class Predictor:
             lev = np.stack([geometry.level_rotation(qq) for qq in q])
             g = geometry.tokens(geometry.sample_range(r, self.encoder.grid), o, d, lev, grid=self.encoder.grid)
             feats = np.concatenate([np.asarray(feats, np.float32), g], axis=-1)
-        fn = self._hazard_from_feats if output == "hazard" else self._quantiles_from_feats
-        haz = np.asarray(fn(self.params, jnp.asarray(feats), tuple(int(v) for v in x.shape[1:3])), np.float32)
+        haz = np.asarray(self._from_feats(self.params, jnp.asarray(feats), tuple(int(v) for v in x.shape[1:3]),
+                                          0 if output == "hazard" else 1), np.float32)
         return haz[0] if single else haz
 
     def describe(self) -> dict:

@@ -282,27 +282,27 @@ class MedianSlip:
     readout's max(q90 - q10, q50): `launch.py drive --learned-hazard q50`. The uncertainty term q90 - q10
     carried next to no slip on the tuning seed's detour images (`drive --agreement`, docs/deploy.md)."""
 
-    kind = "q50"
-
     def __init__(self, predictor):
         self.predictor = predictor
         self.needs_range = getattr(predictor, "needs_range", False)
 
-    def __call__(self, images, range_image=None, **kw):
-        if kw.get("output", "hazard") != "hazard":
-            return self.predictor(images, range_image, **kw)
-        return self.predictor(images, range_image, **kw, output="quantiles")[..., 1]
+    def __call__(self, images, range_image=None, *, output="hazard", **kw):
+        if output not in ("hazard", "quantiles"):
+            raise ValueError(f"output must be 'hazard' or 'quantiles', got {output!r}")
+        q = self.predictor(images, range_image, output="quantiles", **kw)
+        return q if output == "quantiles" else q[..., 1]
 
     def describe(self) -> dict:
         return {**self.predictor.describe(), "hazard": "q50"}
 
 
-def learned_hazard(predictor, left, depth_HxW, pose: frames.Pose, left_m) -> np.ndarray:
+def learned_hazard(predictor, left, depth_HxW, pose: frames.Pose, left_m, **kw) -> np.ndarray:
     """The trained run's hazard of the left image; a run on stereo geometry channels also gets the
-    frame's stereo range (the one the maps use) and the rover's attitude, as the features job fed it."""
+    frame's stereo range (the one the maps use) and the rover's attitude, as the features job fed it.
+    kw: passed on (output="quantiles" for the readout's quantiles)."""
     if getattr(predictor, "needs_range", False):
-        return predictor(left, depth_HxW, quaternion=pose.quaternion, camera_model=left_m)
-    return predictor(left)
+        return predictor(left, depth_HxW, quaternion=pose.quaternion, camera_model=left_m, **kw)
+    return predictor(left, **kw)
 
 
 def oracle_hazard(mission: Mission, rays, pose: frames.Pose, range_truth_HxW) -> np.ndarray:
@@ -544,8 +544,7 @@ def hazard_pixels(predictor, missions, params: costmap.Params, *, poses_per_miss
                 depth = stereo.stereo_range(left, right, left_m, right_m)
             h = learned_hazard(predictor, left, depth, pose, left_m)[ok]
             if parts:
-                q = predictor(left, depth, quaternion=pose.quaternion, camera_model=left_m, output="quantiles")[ok] \
-                    if getattr(predictor, "needs_range", False) else predictor(left, output="quantiles")[ok]
+                q = learned_hazard(predictor, left, depth, pose, left_m, output="quantiles")[ok]
                 h = np.stack([h, q[:, 1], q[:, 2] - q[:, 0]], 1)
             learned.append(h), oracle.append(orc[ok])
             ranges.append(rng_truth[ok])

@@ -98,7 +98,6 @@ class Run:
         self.path = pathlib.Path(path)
         self.run_file = self.path / "run.json"
         self.config_file = self.path / "config.json"
-        self.drive_params_file = self.path / "enav_params.json"     # `launch.py drive --calibrate` writes it
 
     def exists(self) -> bool:
         return self.run_file.is_file()
@@ -106,7 +105,7 @@ class Run:
     def drive_params(self, hazard: str = "hazard"):
         """The run's own ENav parameter file for a learned hazard kind (`launch.py drive --learned-hazard`):
         enav_params.json for the readout's hazard, enav_params.<kind>.json for another."""
-        return self.drive_params_file if hazard == "hazard" else self.path / f"enav_params.{hazard}.json"
+        return self.path / ("enav_params.json" if hazard == "hazard" else f"enav_params.{hazard}.json")
 
     @functools.cached_property
     def _doc(self) -> dict:

@@ -118,19 +118,17 @@ def main(argv: list[str]) -> int:
         cal = cl.calibrate_learned(predictor, args.seed, range(args.first, args.first + args.worlds), params, length_m=length,
                                    families=families)
         print(json.dumps(cal, indent=1))
-        dest = own
+        calibrated = params.replace(**{k: cal[k] for k in ("learned_avg_hazard_cost_threshold",    # validated
+                                                           "learned_avg_hazard_cost_weight", "learned_max_global_avg_hazard")})
         doc = {"_doc": f"ENav parameters for the run {args.workdir}: those of {params_file or 'jtrav/deploy/enav_params.json'} with "
                        f"the learned_* keys from `launch.py drive --calibrate` (seed {args.seed}, missions "
                        f"{args.first}-{args.first + args.worlds - 1}, families {','.join(families)}, {cal['pixels']} pixels, "
                        f"learned hazard {args.learned_hazard}); "
                        "docs/deploy.md describes every key",
-               "_calibration": cal, **{k: v for k, v in vars(params).items()}}
-        doc.update({k: cal[k] for k in ("learned_avg_hazard_cost_threshold", "learned_avg_hazard_cost_weight",
-                                       "learned_max_global_avg_hazard")})
-        costmap.load_params(None, **{k: v for k, v in doc.items() if not k.startswith("_")})     # valid before written
-        dest.write_text(json.dumps(doc, indent=1) + "\n")
+               "_calibration": cal, **vars(calibrated)}
+        own.write_text(json.dumps(doc, indent=1) + "\n")
         extra = "" if args.learned_hazard == "hazard" else f" --learned-hazard {args.learned_hazard}"
-        print(f"wrote {dest} (drives with --workdir {args.workdir}{extra} use it unless --params says otherwise)")
+        print(f"wrote {own} (drives with --workdir {args.workdir}{extra} use it unless --params says otherwise)")
         return 0
     out = pathlib.Path(args.out) if args.out else (pathlib.Path(args.workdir) / "drive" if args.workdir else pathlib.Path("drive"))
     out.mkdir(parents=True, exist_ok=True)

@@ -7,7 +7,8 @@ For each preset: one sol's terrain, then stereo frames rendered from poses along
 Reported: seconds per frame and per megapixel (both cameras), march steps per ray, and the ratio of
 the render time to a lower bound = rays x (steps per ray actually taken) x (the measured time of
 one bare vectorised march step: advance, mirror into the grid, cell index, one gather, compare,
-on as many rays). The
+on as many rays: what the NumPy march `raymarch.march_reference` cannot beat), and the NumPy
+reference's march time over the compiled march's (`raymarch.march`, same rays, same bits). The
 per-sol time is measured for ci and default (a whole sol, files included); full is extrapolated
 (one sol's terrain + plan + physics, plus frames x the frame time). Single process.
 """
@@ -31,12 +32,13 @@ def bare_step_seconds(g, n, *, reps=20):
     u = rng.uniform(0, g.shape[0] - 2, n).astype(np.float32)
     v = rng.uniform(0, g.shape[1] - 2, n).astype(np.float32)
     du, dv, e, de, t = (rng.standard_normal(n).astype(np.float32) for _ in range(5))
+    packed = np.ascontiguousarray(g.packed)
     best = np.inf
     for _ in range(reps):
         t0 = time.perf_counter()
         uu, vv = raymarch._reflect(u + t * du, g.shape[0]), raymarch._reflect(v + t * dv, g.shape[1])
         k = uu.astype(np.int32) * np.int32(g.shape[1] - 1) + vv.astype(np.int32)
-        hit = (e + t * de) <= np.take(g.packed, k, axis=0)[:, 0]
+        hit = (e + t * de) <= np.take(packed, k, axis=0)[:, 0]
         t = t + 0.01 * hit
         best = min(best, time.perf_counter() - t0)
     return best / n
@@ -59,7 +61,7 @@ def bench_preset(preset, frames, seed):
     scene.set_sun(el, az, sv)
     t_scene = time.perf_counter() - t0
     idx = np.linspace(0, len(path["x"]) - 1, frames + 2).astype(int)[1:-1]
-    times, march_times, steps, n_rays = [], [], 0, 0
+    times, march_times, ref_times, steps, n_rays = [], [], [], 0, 0
     for i in idx:
         R = fr.euler_to_matrix(ph["u"][i, 1], ph["u"][i, 2], ph["yaw"][i])
         O = render._to_site(rays[0].reshape(-1, 3), R, ph["p_true"][i])
@@ -72,6 +74,11 @@ def bench_preset(preset, frames, seed):
                                floor_rad=cfg.render.step_floor_px * pixel_rad, max_iter=cfg.render.max_iter,
                                refine_iter=cfg.render.refine_iter, far_m=cfg.render.far_m)
         march_times.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        raymarch.march_reference(scene.grid, O, D, t_near=cfg.render.t_near_m, t_far=cfg.render.t_far_m,
+                                 floor_rad=cfg.render.step_floor_px * pixel_rad, max_iter=cfg.render.max_iter,
+                                 refine_iter=cfg.render.refine_iter, far_m=cfg.render.far_m)
+        ref_times.append(time.perf_counter() - t0)
         steps += st["steps"]
         n_rays += st["rays"]
     per_frame = float(np.median(times))
@@ -82,6 +89,7 @@ def bench_preset(preset, frames, seed):
     row = dict(preset=preset, size=f"{left.width}x{left.height}", frame_s=per_frame,
                s_per_mpx=per_frame / (rays_per_frame / 1e6), steps_per_ray=spr, ns_per_bare_step=t_step * 1e9,
                lower_s=lower, ratio=per_frame / lower, march_ratio=float(np.median(march_times)) / lower,
+               ref_ratio=float(np.median(ref_times)) / float(np.median(march_times)),
                phys_s=t_phys, scene_s=t_scene)
     if preset in ("ci", "default"):
         import tempfile
@@ -106,15 +114,16 @@ def main(argv=None):
     args = ap.parse_args(argv)
     rows = [bench_preset(p, 1 if p == "full" else args.frames, args.seed) for p in args.presets]
     print(f"{'preset':8s} {'image':>9s} {'s/frame':>8s} {'s/Mpx':>7s} {'steps/ray':>9s} {'ns/step':>7s} "
-          f"{'bound s':>8s} {'x bound':>7s} {'march x':>7s} {'s/sol':>7s} {'frames':>6s} {'world':>9s}")
+          f"{'bound s':>8s} {'x bound':>7s} {'march x':>7s} {'ref/jit':>7s} {'s/sol':>7s} {'frames':>6s} {'world':>9s}")
     for r in rows:
         world_t = r["world_s"]
         world_str = f"{world_t / 3600:.1f} h" if world_t > 3600 else f"{world_t:.0f} s"
         print(f"{r['preset']:8s} {r['size']:>9s} {r['frame_s']:8.3f} {r['s_per_mpx']:7.2f} {r['steps_per_ray']:9.1f} "
-              f"{r['ns_per_bare_step']:7.1f} {r['lower_s']:8.3f} {r['ratio']:7.1f} {r['march_ratio']:7.1f} "
+              f"{r['ns_per_bare_step']:7.1f} {r['lower_s']:8.3f} {r['ratio']:7.1f} {r['march_ratio']:7.1f} {r['ref_ratio']:7.1f} "
               f"{r['sol_s']:7.1f} {r['sol_frames']:6d} {world_str:>9s}")
     print("s/Mpx counts the pixels of both cameras; 'x bound' = frame time / (rays x steps/ray x bare step), "
-          "'march x' the same for the march alone; world = s/sol x sols, one process"
+          "'march x' the same for the march alone; 'ref/jit' the NumPy reference march (march_reference) "
+          "over the compiled one, same rays; world = s/sol x sols, one process"
           + ("; full: extrapolated from one frame" if "full" in args.presets else ""))
 
 

@@ -71,6 +71,31 @@ def test_ray_march_matches_dense_stepping():
     assert np.median(err) < 0.003 and np.percentile(err, 95) < 0.01
 
 
+def test_compiled_march_gives_the_numpy_reference_bit_for_bit():
+    """The compiled per-ray loop against the whole-array NumPy march, rays that hit, miss, graze,
+    leave the grid (mirrored) and run out of steps, on a grid whose slopes need the tile bounds."""
+    rng = np.random.default_rng(2)
+    cell, n = 0.04, 150
+    x = np.arange(n) * cell
+    h = 0.4 * np.sin(x[:, None] / 0.5) * np.cos(x[None, :] / 0.8) + 0.03 * rng.standard_normal((n, n))
+    h[60:66, 80:90] += 0.5
+    g = raymarch.build_grid(h, (0.0, 0.0), cell, tile_m=0.4)
+    m = 20000
+    o = np.column_stack([rng.uniform(0.5, 5.5, m), rng.uniform(0.5, 5.5, m), rng.uniform(-2.5, -0.8, m)])
+    az, el = rng.uniform(0, 2 * np.pi, m), rng.uniform(np.deg2rad(-70), np.deg2rad(20), m)
+    d = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), -np.sin(el)], 1)
+    for max_iter in (400, 12):                                        # 12: many rays unfinished
+        kw = dict(t_near=0.05, t_far=25.0, floor_rad=0.004, max_iter=max_iter, refine_iter=6, far_m=8.0)
+        t, st = raymarch.march(g, o, d, **kw)
+        t_ref, st_ref = raymarch.march_reference(g, o, d, **kw)
+        assert t.dtype == t_ref.dtype == np.float32
+        np.testing.assert_array_equal(t, t_ref)                       # NaN where both found no ground
+        assert st == st_ref
+        if max_iter == 400:
+            assert 0.2 < np.isfinite(t).mean() < 0.98 and st["unfinished"] == 0
+    assert st["unfinished"] > 0
+
+
 def test_shadow_map_matches_a_per_cell_sweep():
     n, cell = 60, 0.1
     h = np.zeros((n, n), np.float32)

@@ -96,6 +96,19 @@ def test_compiled_march_gives_the_numpy_reference_bit_for_bit():
     assert st["unfinished"] > 0
 
 
+def test_compiled_field_lookup_and_rotation_give_the_numpy_bits():
+    rng = np.random.default_rng(3)
+    h = rng.standard_normal((70, 90)).cumsum(0) * 0.01
+    g = raymarch.build_grid(h, (-1.0, 2.0), 0.05, tile_m=0.5)
+    fields = rng.standard_normal((70, 90, 5)).astype(np.float32)
+    x, y = rng.uniform(-3.0, 6.0, 5000), rng.uniform(0.0, 9.0, 5000)     # inside, and mirrored outside
+    np.testing.assert_array_equal(render._sample(fields, g, x, y), render.sample_reference(fields, g, x, y))
+    p, R, t = rng.standard_normal((4000, 3)), np.linalg.qr(rng.standard_normal((3, 3)))[0], rng.standard_normal(3)
+    ref = p[:, :1] * R[:, 0] + p[:, 1:2] * R[:, 1] + p[:, 2:3] * R[:, 2]
+    np.testing.assert_array_equal(render._to_site(p, R, None), ref)
+    np.testing.assert_array_equal(render._to_site(p, R, t), ref + t)
+
+
 def test_shadow_map_matches_a_per_cell_sweep():
     n, cell = 60, 0.1
     h = np.zeros((n, n), np.float32)

@@ -9,6 +9,7 @@ well scaled by the binning, 12-bit quantisation (8-bit images keep the top 8 bit
 
 import dataclasses
 
+import numba
 import numpy as np
 from scipy import ndimage
 
@@ -103,7 +104,33 @@ def shadow_map(height, cell_m, el_deg, az_deg, *, margin_m=8.0):
 
 
 def _sample(fields, g, x, y):
-    """Bilinear lookup of all field channels at SITE (x, y) (mirrored outside the grid)."""
+    """Bilinear lookup of all field channels at SITE (x, y) (mirrored outside the grid): N x C float64.
+
+    One compiled loop (`_sample_rows`) doing what the NumPy lines of `sample_reference` do, in the
+    same order and precision (float32 cell coordinates, float64 weights), so the same bits."""
+    nx, ny = g.shape
+    u = ((x - g.origin_xy[0]) / g.cell_m).astype(np.float32)
+    v = ((y - g.origin_xy[1]) / g.cell_m).astype(np.float32)
+    return _sample_rows(np.ascontiguousarray(fields.reshape(nx * ny, -1), np.float32), u, v, nx, ny)
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _sample_rows(flat, u, v, nx, ny):
+    n, c = len(u), flat.shape[1]
+    out = np.empty((n, c), np.float64)
+    for r in range(n):
+        ur, vr = raymarch._reflect1(u[r], nx), raymarch._reflect1(v[r], ny)
+        i, j = np.int32(ur), np.int32(vr)
+        fu, fv = np.float64(ur) - np.float64(i), np.float64(vr) - np.float64(j)
+        k = np.int64(i) * ny + j
+        for q in range(c):
+            out[r, q] = ((flat[k, q] * (1 - fv) + flat[k + 1, q] * fv) * (1 - fu)
+                         + (flat[k + ny, q] * (1 - fv) + flat[k + ny + 1, q] * fv) * fu)
+    return out
+
+
+def sample_reference(fields, g, x, y):
+    """`_sample` as whole-array NumPy (the reference tests/test_sim.py compares the compiled one with)."""
     nx, ny = g.shape
     u = raymarch._reflect(((x - g.origin_xy[0]) / g.cell_m).astype(np.float32), nx)
     v = raymarch._reflect(((y - g.origin_xy[1]) / g.cell_m).astype(np.float32), ny)
@@ -179,9 +206,21 @@ def render_pair(scene, rays, pose_R, pose_t, sun_vec_site, el_deg, cfg, rng, *, 
 
 
 def _to_site(p_Nx3, R, t):
-    """R p + t row by row (a skinny matmul is slow in NumPy)."""
-    out = p_Nx3[:, :1] * R[:, 0] + p_Nx3[:, 1:2] * R[:, 1] + p_Nx3[:, 2:3] * R[:, 2]
-    return out if t is None else out + t
+    """R p + t row by row, as ((p0 R[:, 0] + p1 R[:, 1]) + p2 R[:, 2]) + t in float64 (one compiled
+    loop; a BLAS matmul would sum in another order and give other bits)."""
+    p = np.ascontiguousarray(p_Nx3, np.float64)
+    R = np.ascontiguousarray(R, np.float64)
+    return _rotate_rows(p, R, np.zeros(3) if t is None else np.asarray(t, np.float64).reshape(3), t is not None)
+
+
+@numba.njit(cache=True)
+def _rotate_rows(p, R, t, add):
+    out = np.empty_like(p)
+    for n in range(p.shape[0]):
+        for r in range(3):
+            v = p[n, 0] * R[r, 0] + p[n, 1] * R[r, 1] + p[n, 2] * R[r, 2]
+            out[n, r] = v + t[r] if add else v
+    return out
 
 
 def pose_matrix(quaternion):

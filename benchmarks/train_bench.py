@@ -35,6 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+from jtrav import objectives, parallel  # noqa: E402
 from jtrav import train_step as ts  # noqa: E402
 from jtrav.configs import load_config  # noqa: E402
 from jtrav.fake_data import fake_batch  # noqa: E402
@@ -79,7 +80,7 @@ def _setup(s, cfg, *, dtype, n_batches=1):
 
     mcfg = ml_collections.ConfigDict(dict(s["model"], dtype=dtype))
     graphdef, pure = init_params(mcfg, feat_dim=s["dim"], psd_dim=s["psd"], seed=0)
-    mesh = ts.make_mesh()
+    mesh = parallel.make_mesh()
     n_dev = mesh.devices.size
     B = s["batch"] - s["batch"] % n_dev or n_dev
     feats_dtype = np.float16 if dtype == "float32" else jnp.bfloat16
@@ -90,7 +91,7 @@ def _setup(s, cfg, *, dtype, n_batches=1):
         b["example_mask"][:] = True
         batches.append(b)
     s1 = cfg.stage1
-    loss_fn = functools.partial(ts.stage1_loss, temperature=s1.temperature, mm_logit_scale=s1.mm_logit_scale,
+    loss_fn = functools.partial(objectives.ours_loss, temperature=s1.temperature, mm_logit_scale=s1.mm_logit_scale,
                                 w_mask=s1.w_mask, lambda_mm=s1.lambda_mm)
     tx, sched = ts.make_optimizer(s1, steps=1000)
     return graphdef, pure, mesh, batches, loss_fn, tx, sched
@@ -104,13 +105,13 @@ def bench_loop(name, s, cfg, *, dtype, steps, repeat):
     state = ts.init_state_on(mesh, tx, {k: pure[k] for k in ("decoder", "proprio")}, {"head": pure["head"]})
     rng = jax.random.key(0)
     step = ts.make_train_step(graphdef, loss_fn, tx, sched, mesh)
-    logged, new_window = ts.make_logged_step(step, mesh, state, ts.shard_batch(batches[0], mesh), rng)
+    logged, new_window = ts.make_logged_step(step, mesh, state, parallel.shard_batch(batches[0], mesh), rng)
     log_every = int(cfg.log_every)
 
     def per_step(state, n):
         pending = None
         for i in range(n):
-            state, metrics = step(state, ts.shard_batch(batches[i % len(batches)], mesh), rng)
+            state, metrics = step(state, parallel.shard_batch(batches[i % len(batches)], mesh), rng)
             if pending is not None:
                 m = {k: float(v) for k, v in jax.device_get(pending).items()}
                 assert all(np.isfinite(v) for v in m.values()), m
@@ -121,7 +122,7 @@ def bench_loop(name, s, cfg, *, dtype, steps, repeat):
     def window(state, n):
         win = new_window()
         for i in range(n):
-            state, win = logged(state, win, ts.shard_batch(batches[i % len(batches)], mesh), rng)
+            state, win = logged(state, win, parallel.shard_batch(batches[i % len(batches)], mesh), rng)
             if (i + 1) % log_every == 0 or i + 1 == n:
                 check_window(name, jax.device_get(win))
                 win = new_window()
@@ -152,7 +153,7 @@ def bench(name, s, cfg, *, dtype, steps, warmup):
     n_dev = mesh.devices.size
     B = batch["feats"].shape[0]
     state = ts.init_state_on(mesh, tx, {k: pure[k] for k in ("decoder", "proprio")}, {"head": pure["head"]})
-    batch = ts.shard_batch(batch, mesh)
+    batch = parallel.shard_batch(batch, mesh)
     rng = jax.random.key(0)
     step = ts.make_train_step(graphdef, loss_fn, tx, sched, mesh)
     t = time.perf_counter()

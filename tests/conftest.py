@@ -7,6 +7,12 @@ import shutil
 import pytest
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+# The tests compile many tiny XLA programs and run each for a few steps, so XLA's cheapest backend
+# optimisation level (faster to compile, slower to run) is set for the whole session before JAX
+# starts, and every subprocess a test starts inherits it. Flags a user set come after it and win.
+FAST_XLA = "--xla_backend_optimization_level=0"
+os.environ["XLA_FLAGS"] = f"{FAST_XLA} {os.environ.get('XLA_FLAGS', '')}".strip()
 # Everything the tests read ships in the repository (tests/fixtures/README.md says where each file came from).
 FIXTURES = ROOT / "tests" / "fixtures"
 NAVCAM_JSON = FIXTURES / "m2020_navcam_left_sol629.json"

@@ -21,7 +21,7 @@ import jax
 import numpy as np
 import pytest
 
-from conftest import ROOT
+from conftest import FAST_XLA, ROOT
 from input_pipeline import pipeline
 from jtrav import checkpoints, distributed
 from jtrav.errors import UsageError
@@ -30,7 +30,6 @@ from jtrav.fake_data import FakeLoader
 from jtrav.models.traversability import init_params
 from test_pipeline import GRID, DIM, NF, write_tiny
 
-FAST_XLA = "--xla_backend_optimization_level=0"
 STEPS = ["--config.stage1.steps=6", "--config.stage2.steps=2", "--config.ckpt_every=3",
          "--config.log_every=3", "--config.data.num_threads=1", "--config.data.prefetch=1"]
 

@@ -24,13 +24,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from conftest import ROOT
+from conftest import FAST_XLA, ROOT
 from jtrav import train as jt
 from jtrav.configs import apply_overrides, load_config
 from jtrav.errors import UsageError
 
 SMOKE = str(ROOT / "experiments" / "smoke.py")
-FAST_XLA = "--xla_backend_optimization_level=0"
 
 
 def _background(script, xla_flags):

@@ -2,6 +2,11 @@
 
     python benchmarks/loss_bench.py [--sizes 256 512 1024 2048 4096] [--dim 64] [--negatives 64]
                                     [--temperature 0.1] [--layout random|half-circle]
+    python benchmarks/loss_bench.py --parts [--sizes 384 2048]
+
+--parts times rank_loss's pieces at each P instead (one jit each, best of --repeat): one row-wise
+searchsorted (the value and the gradient take four), one P x P cumsum and one P x P gather,
+beside the whole value + grad, and prints the four searchsorteds' share of it.
 
 Measured in one run, for each P, of one jitted `jax.value_and_grad` call w.r.t. features and
 negatives (median of --repeat calls after a warm-up; compile time excluded):
@@ -119,6 +124,42 @@ def _max_rel_diff(out, ref):
     return max(dv, dg)
 
 
+def parts(args):
+    """--parts: rank_loss's pieces at each P, each its own jit (best of --repeat calls)."""
+    def best(fn, *a):
+        fn = jax.jit(fn)
+        jax.block_until_ready(fn(*a))
+        ts = []
+        for _ in range(max(args.repeat, 1)):
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn(*a))
+            ts.append(time.perf_counter() - t0)
+        return min(ts)
+
+    print(f"jax {jax.__version__} on {jax.devices()[0].device_kind} ({os.cpu_count()} CPUs, load average "
+          f"{os.getloadavg()[0]:.1f}); D={args.dim}, M={args.negatives}, t={args.temperature}; ms, best of {args.repeat}")
+    print(f"{'P':>6s} {'searchsorted':>12s} {'cumsum':>8s} {'gather':>8s} {'value+grad':>11s} {'4 searchsorted':>15s}")
+    for P in args.sizes:
+        rng = np.random.default_rng(P)
+        s = jnp.asarray(np.sort(np.round(rng.uniform(size=P), 2)).astype(np.float32))
+        f = rng.normal(size=(P, args.dim))
+        f = jnp.asarray((f / np.linalg.norm(f, axis=1, keepdims=True)).astype(np.float32))
+        n = rng.normal(size=(args.negatives, args.dim))
+        n = jnp.asarray((n / np.linalg.norm(n, axis=1, keepdims=True)).astype(np.float32))
+        fv = jnp.ones(P, bool)
+        d, left, _ = losses._run_keys(s, fv)
+        x = jnp.asarray(rng.standard_normal((P, P)).astype(np.float32))
+        idx = jnp.asarray(rng.integers(0, P, (P, P)).astype(np.int32))
+        t_ss = best(lambda k, q: losses._rows_searchsorted(k, q, "right"), left, -d)
+        t_cs = best(lambda x: jnp.cumsum(x, axis=1), x)
+        t_ga = best(losses._gather, x, idx)
+        t_vg = best(jax.value_and_grad(lambda f, n: losses.rank_loss(f, s, n, temperature=args.temperature),
+                                       argnums=(0, 1)), f, n)
+        print(f"{P:6d} {1e3 * t_ss:12.1f} {1e3 * t_cs:8.1f} {1e3 * t_ga:8.1f} {1e3 * t_vg:11.1f} "
+              f"{4 * t_ss / t_vg:14.0%}", flush=True)
+    return 0
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -136,7 +177,10 @@ def main(argv=None):
     ap.add_argument("--block", type=int, default=64, help="anchors per cubic-blocked block")
     ap.add_argument("--methods", nargs="+", default=list(METHODS), choices=list(METHODS),
                     help="which to run (rank_loss always runs: it is the reference)")
+    ap.add_argument("--parts", action="store_true", help="time rank_loss's pieces instead (module docstring)")
     args = ap.parse_args(argv)
+    if args.parts:
+        return parts(args)
 
     print(f"jax {jax.__version__} on {jax.devices()[0].device_kind} "
           f"({os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}); D={args.dim}, "

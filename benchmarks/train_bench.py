@@ -13,7 +13,9 @@ in the same run (best of --repeat), so the ratio compares like with like on one 
            decoder (width 320, depth 4), the pipeline's default row maxima (P = 2048 track
            pixels, 1024 mask pixels, 256 negatives, 8 segments).
   smoke    CI's: experiments/smoke.py's 32-wide decoder on the ci world's 8 x 11 x 48 tokens.
-Random batches (jtrav/fake_data.py); nothing is read from disk.
+Random batches (jtrav/fake_data.py); nothing is read from disk. --rank both times the step with
+L_rank by losses.rank_loss and by losses.rank_loss_segments (config.stage1.rank_by_segment; the
+batches' track slips are then their segments', as the features job writes them) one after the other.
 
 --loop times the training loop's host side instead, in steps/s over --loop-steps steps, each
 step putting a host batch on the devices as `jtrav.train.run_stage` does: `per-step` reads every
@@ -74,7 +76,7 @@ def matmul_peak(dtype, n, repeat):
     return 2.0 * n ** 3 / best, best
 
 
-def _setup(s, cfg, *, dtype, n_batches=1):
+def _setup(s, cfg, *, dtype, n_batches=1, by_segment=False):
     """(graphdef, pure params, mesh, host batches, loss_fn, tx, sched) for one shape set."""
     import ml_collections
 
@@ -89,10 +91,12 @@ def _setup(s, cfg, *, dtype, n_batches=1):
         b = fake_batch(np.random.default_rng(i), batch_size=B, grid=s["grid"], dim=s["dim"], psd_dim=s["psd"],
                        image_hw=s["image_hw"], feats_dtype=feats_dtype, **s["sizes"])
         b["example_mask"][:] = True
+        if by_segment:  # each track pixel labelled with its interval's slip, as the features job does
+            b["track_slip"] = np.take_along_axis(b["seg_slip"], b["track_seg"], axis=1).astype(np.float32)
         batches.append(b)
     s1 = cfg.stage1
     loss_fn = functools.partial(objectives.ours_loss, temperature=s1.temperature, mm_logit_scale=s1.mm_logit_scale,
-                                w_mask=s1.w_mask, lambda_mm=s1.lambda_mm)
+                                w_mask=s1.w_mask, lambda_mm=s1.lambda_mm, rank_by_segment=by_segment)
     tx, sched = ts.make_optimizer(s1, steps=1000)
     return graphdef, pure, mesh, batches, loss_fn, tx, sched
 
@@ -148,8 +152,8 @@ def bench_loop(name, s, cfg, *, dtype, steps, repeat):
                 cpu_per_step=cpu_med["per-step"], cpu_window=cpu_med["window"])
 
 
-def bench(name, s, cfg, *, dtype, steps, warmup):
-    graphdef, pure, mesh, (batch,), loss_fn, tx, sched = _setup(s, cfg, dtype=dtype)
+def bench(name, s, cfg, *, dtype, steps, warmup, by_segment=False):
+    graphdef, pure, mesh, (batch,), loss_fn, tx, sched = _setup(s, cfg, dtype=dtype, by_segment=by_segment)
     n_dev = mesh.devices.size
     B = batch["feats"].shape[0]
     state = ts.init_state_on(mesh, tx, {k: pure[k] for k in ("decoder", "proprio")}, {"head": pure["head"]})
@@ -192,6 +196,9 @@ def main(argv=None):
     ap.add_argument("--warmup", type=int, default=2)
     ap.add_argument("--matmul", type=int, default=None, help="peak matmul size n (default 8192 GPU, 2048 CPU)")
     ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument("--rank", choices=("general", "segment", "both"), default="general",
+                    help="L_rank by losses.rank_loss (general), by rank_loss_segments "
+                         "(config.stage1.rank_by_segment), or both side by side with their ratio")
     ap.add_argument("--loop", action="store_true",
                     help="time the loop (per-step metric reads vs the log window) instead of the step")
     ap.add_argument("--loop-steps", type=int, default=100, help="steps per timed loop")
@@ -218,11 +225,21 @@ def main(argv=None):
     print(f"matmul peak: {n}^3 {dtype} in {t_mm * 1e3:.2f} ms = {peak_dev / 1e12:.3f} TFLOP/s per device")
     print(f"{'shapes':8s} {'batch':>5s} {'tokens':>6s} {'D':>5s} {'decoder':>9s} {'compile s':>9s} {'step ms':>9s} "
           f"{'steps/s':>8s} {'GFLOP/step':>10s} {'TFLOP/s':>8s} {'% peak':>7s}")
+    kinds = {"general": [False], "segment": [True], "both": [False, True]}[args.rank]
     for name in args.shapes:
-        r = bench(name, sets[name], cfg, dtype=dtype, steps=args.steps, warmup=args.warmup)
-        print(f"{r['name']:8s} {r['batch']:5d} {r['tokens']:6d} {r['dim']:5d} {r['decoder_params']:9,d} "
-              f"{r['compile_s']:9.1f} {r['step_s'] * 1e3:9.1f} {r['steps_per_s']:8.2f} {r['flops_per_step'] / 1e9:10.1f} "
-              f"{r['flops_per_s'] / 1e12:8.3f} {100 * r['flops_per_s'] / peak:6.1f}%", flush=True)
+        got = {}
+        for by_segment in kinds:
+            r = got[by_segment] = bench(name, sets[name], cfg, dtype=dtype, steps=args.steps, warmup=args.warmup,
+                                        by_segment=by_segment)
+            label = r["name"] + (" seg" if by_segment else "")
+            # FLOP/s of the segment form are of its own (smaller) program: compare step times
+            print(f"{label:8s} {r['batch']:5d} {r['tokens']:6d} {r['dim']:5d} {r['decoder_params']:9,d} "
+                  f"{r['compile_s']:9.1f} {r['step_s'] * 1e3:9.1f} {r['steps_per_s']:8.2f} {r['flops_per_step'] / 1e9:10.1f} "
+                  f"{r['flops_per_s'] / 1e12:8.3f} {100 * r['flops_per_s'] / peak:6.1f}%", flush=True)
+        if len(got) == 2:
+            print(f"  {name}: step by segment {got[True]['step_s'] * 1e3:.1f} ms vs general {got[False]['step_s'] * 1e3:.1f} ms: "
+                  f"{got[False]['step_s'] / got[True]['step_s']:.2f}x; the general step's FLOPs at the segment step's "
+                  f"time: {100 * got[False]['flops_per_step'] / got[True]['step_s'] / peak:.1f}% of peak", flush=True)
     return 0
 
 

@@ -43,7 +43,7 @@ def get_config(arg=None):
     # a CLIP-style temperature of 0.1 for L_MM is mm_logit_scale=10.
     c.stage1 = dict(steps=400, lr=1e-3, warmup_steps=40, final_lr_frac=0.02, weight_decay=1e-4,
                     grad_clip=1.0, b1=0.9, b2=0.999, temperature=0.1, mm_logit_scale=10.0,
-                    w_mask=0.05, lambda_mm=1.0)
+                    w_mask=0.05, lambda_mm=1.0, rank_by_segment=False)
     # Stage 2: pinball loss of the quantile head on the calib sols, decoder frozen
     c.stage2 = dict(steps=200, lr=3e-3, warmup_steps=20, final_lr_frac=0.02, weight_decay=0.0,
                     grad_clip=1.0, b1=0.9, b2=0.999)

@@ -315,6 +315,59 @@ def rank_loss(f_PxD, s_P, n_MxD, *, temperature, f_mask_P=None, n_mask_M=None):
     return jnp.where(nan_slip, jnp.nan, loss)
 
 
+def rank_loss_segments(f_PxD, seg_P, slip_S, n_MxD, *, temperature, f_mask_P=None, n_mask_M=None):
+    """`rank_loss` of rows whose slip is their segment's: s_i = slip_S[seg_P[i]], exactly.
+
+    Track pixels are labelled with the slip of their visual-odometry interval, so an image's P
+    rows hold at most S distinct slips (S = 8 at the main job's and the paper's sizes), and whether
+    k is in S_ij (|s_i - s_k| >= |s_i - s_j|) depends on k's segment only. So each anchor's
+    denominators are sums over segments: with E_iG = sum_{k in G, k != i} e^{l_ik} (a P x P exp
+    and a P x P @ P x S product, each group shifted by its own max so none underflows),
+    log den_ij = logsumexp_{G : d(i, G) >= d(i, g_j)} log E_iG, logaddexp the negatives', and
+    sum_{j != i} log den_ij = sum_g n_ig log den_i(g) with n_ig the valid j != i of segment g.
+    The distances are the same float32 |s_i - s_G| rank_loss compares, so every S_ij is the same
+    set; the sums run in another order, so values and gradients agree to float32 rounding
+    (tests/test_losses.py), not bit for bit. O(P^2 D + P^2 S) with no sort, search or scan, and
+    plain autodiff. Rows with seg outside [0, S) are ignored, like padded ones.
+    """
+    f_PxD, n_MxD, fv_P, nv_M, dtype = _prepare(f_PxD, n_MxD, f_mask_P, n_mask_M)
+    seg_P = _rows(seg_P, 1, "seg_P")
+    slip_S = _rows(slip_S, 1, "slip_S")
+    P, S = f_PxD.shape[0], slip_S.shape[0]
+    if seg_P.shape != (P,):
+        raise ValueError(f"seg_P must have shape ({P},), got {seg_P.shape}")
+    if P < 2 or S == 0:
+        return jnp.zeros((), dtype)
+    fv_P = fv_P & (seg_P >= 0) & (seg_P < S)
+    seg_P = jnp.clip(seg_P, 0, S - 1)
+    f_PxD = _zero_invalid(f_PxD, fv_P)
+    slip_S = lax.stop_gradient(slip_S.astype(dtype))
+    nan_slip = jnp.any(fv_P & jnp.isnan(slip_S[seg_P]))
+    neg = _neg_big(dtype)
+    pair_PxP = fv_P[:, None] & fv_P[None, :] & ~jnp.eye(P, dtype=bool)
+    l_PxP = jnp.where(pair_PxP, (f_PxD @ f_PxD.T) / temperature, neg)
+    onehot_PxS = (seg_P[:, None] == jnp.arange(S)[None, :]) & fv_P[:, None]
+    # each (anchor, segment) sum shifted by its own largest logit: the largest term is 1 (one
+    # masked row max per segment; a scatter-max is many times slower on CPU under vmap)
+    m_PxS = lax.stop_gradient(jnp.stack(
+        [jnp.max(jnp.where(onehot_PxS[None, :, g], l_PxP, neg), axis=1) for g in range(S)], axis=1))
+    e_PxP = jnp.where(pair_PxP, jnp.exp(l_PxP - jnp.take(m_PxS, seg_P, axis=1)), 0)
+    e_PxS = e_PxP @ onehot_PxS.astype(dtype)
+    log_e_PxS = jnp.where(e_PxS > 0, jnp.log(jnp.where(e_PxS > 0, e_PxS, 1)) + m_PxS, neg)
+    d_PxS = jnp.abs(slip_S[seg_P][:, None] - slip_S[None, :])
+    incl_PxSxS = d_PxS[:, None, :] >= d_PxS[:, :, None]         # [i, g, G]: G in S_ij for j in g
+    log_den_PxS = jax.nn.logsumexp(jnp.where(incl_PxSxS, log_e_PxS[:, None, :], neg), axis=2)
+    if n_MxD.shape[0] > 0:
+        lse_neg_P, _ = _neg_logsumexp(f_PxD, n_MxD, nv_M, temperature, dtype)
+        log_den_PxS = jnp.logaddexp(log_den_PxS, lse_neg_P[:, None])
+    count_S = jnp.sum(onehot_PxS, axis=0)
+    n_PxS = (count_S[None, :] - onehot_PxS).astype(dtype) * fv_P[:, None]  # valid j != i per segment
+    total = jnp.sum(n_PxS * log_den_PxS) - jnp.sum(jnp.where(pair_PxP, l_PxP, 0))
+    n_valid = jnp.sum(fv_P).astype(dtype)
+    loss = total / jnp.maximum(n_valid * (n_valid - 1), 1)
+    return jnp.where(nan_slip, jnp.nan, loss)
+
+
 def mask_loss(f_PxD, n_MxD, *, temperature, f_mask_P=None, n_mask_M=None):
     """(1/P) sum_i [ log sum_m e^{f_i . n_m / t} - (1/(P-1)) sum_{j!=i} f_i . f_j / t ].
 

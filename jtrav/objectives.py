@@ -102,12 +102,16 @@ def _valid(batch, kind):
 
 
 # --------------------------------------------------------------------------------- ours
-def ours_loss(model, batch, keys_B, *, temperature, mm_logit_scale, w_mask, lambda_mm, w_rank=None):
+def ours_loss(model, batch, keys_B, *, temperature, mm_logit_scale, w_mask, lambda_mm, w_rank=None,
+              rank_by_segment=False):
     """L_train = w_rank L_rank + w_mask L_mask + lambda_MM L_MM on one device's shard.
 
     w_rank None: 1 - w_mask (the paper's L_pix = (1 - w) L_rank + w L_mask); 0 drops the ranking
     (the no-Rank-N-Contrast ablation). `temperature` divides the rank and mask logits
-    (f_i . f_j / t); `mm_logit_scale` multiplies the multimodal ones (gamma f_i . z_s)."""
+    (f_i . f_j / t); `mm_logit_scale` multiplies the multimodal ones (gamma f_i . z_s).
+    rank_by_segment: L_rank by `losses.rank_loss_segments` (the same loss to float32 rounding,
+    5-8x faster, for track pixels labelled with their interval's slip); an example whose track
+    slips are not its segments' gets a NaN L_rank, which stops training naming the term."""
     ex_B, hw = batch["example_mask"], batch["image_hw"]
     fmap = model.decoder(batch["feats"], keys_B=keys_B)
     f_BxPxC = sample_features(fmap, batch["track_uv"], hw)
@@ -119,11 +123,19 @@ def ours_loss(model, batch, keys_B, *, temperature, mm_logit_scale, w_mask, lamb
 
     rank = lambda f, s, n, fm, nm: losses.rank_loss(f, s, n, temperature=temperature,
                                                     f_mask_P=fm, n_mask_M=nm)
+    if rank_by_segment:
+        seg_B, slip_BxS = batch["track_seg"], batch["seg_slip"]
+
+        def rank(f, s, n, fm, nm, seg, slip_S):
+            own = jnp.take(slip_S, jnp.clip(seg, 0, slip_S.shape[0] - 1))
+            loss = losses.rank_loss_segments(f, seg, slip_S, n, temperature=temperature, f_mask_P=fm, n_mask_M=nm)
+            return jnp.where(jnp.any(fm & ((seg < 0) | (s != own))), jnp.nan, loss)
     mask = lambda e, n, em, nm: losses.mask_loss(e, n, temperature=temperature, f_mask_P=em,
                                                  n_mask_M=nm)
     skip_rank = w_rank is not None and float(w_rank) == 0.0  # the ablation: the O(P^2) term is not run
     if not skip_rank:
-        rank_B = jax.vmap(rank)(f_BxPxC, batch["track_slip"], n_BxMxC, t_BxP, n_BxM)
+        extra = (seg_B, slip_BxS) if rank_by_segment else ()
+        rank_B = jax.vmap(rank)(f_BxPxC, batch["track_slip"], n_BxMxC, t_BxP, n_BxM, *extra)
     mask_B = jax.vmap(mask)(e_BxQxC, n_BxMxC, e_BxQ, n_BxM)
     mask_ok_B = jnp.sum(e_BxQ, axis=1) >= 1
     if skip_rank:
@@ -351,7 +363,8 @@ def _record(name, readout, stage1_parts, stage1_fn, stage2_loss, *, block=None, 
 # gives the sources); ours takes its hyper-parameters from the experiment's `stage1` block.
 OBJECTIVES = {o.name: o for o in (
     _record("ours", "quantile", ("decoder", "proprio"), ours_loss, quantile_fit, block="stage1",
-            keys=("temperature", "mm_logit_scale", "w_mask", "lambda_mm"), optional={"w_rank": None}),
+            keys=("temperature", "mm_logit_scale", "w_mask", "lambda_mm"),
+            optional={"w_rank": None, "rank_by_segment": False}),
     _record("vstrong", "prototype", ("decoder",), vstrong_loss, prototype_fit, block="vstrong",
             defaults=dict(temperature=0.1, w_traj=1.0, w_mask=1.0, n_random=64, min_px=8.0)),
     _record("sterling", "quantile", ("decoder", "proprio", "projector"), sterling_loss, quantile_fit,

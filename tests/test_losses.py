@@ -392,6 +392,54 @@ def test_rank_float32_low_temperature_under_vmap():
         assert np.max(np.abs(gf[b] - want[1])) <= 1e-3 * np.max(np.abs(want[1]))
 
 
+def _segment_case(P, S, M, seed):
+    """Unit features, slips of S segments (two segments tied), padded rows and rows of no segment."""
+    rng = np.random.default_rng(seed)
+    f = rng.normal(size=(P, 16)).astype(np.float32)
+    f /= np.linalg.norm(f, axis=1, keepdims=True)
+    n = rng.normal(size=(M, 16)).astype(np.float32)
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    slip = np.round(rng.uniform(0, 0.5, S), 2).astype(np.float32)
+    slip[-1] = slip[0]
+    seg = rng.integers(0, S, P).astype(np.int32)
+    seg[:2] = -1
+    fm, nm = rng.uniform(size=P) > 0.15, rng.uniform(size=M) > 0.2
+    return f, n, slip, seg, fm, nm
+
+
+@pytest.mark.parametrize("P,S,M,t", [(2, 1, 0, 0.1), (64, 4, 16, 0.1), (300, 8, 0, 0.05), (200, 6, 10, 0.01),
+                                     (384, 8, 96, 0.1)])
+def test_rank_by_segment_equals_rank_loss(P, S, M, t):
+    f, n, slip, seg, fm, nm = _segment_case(P, S, M, seed=P + S)
+    if P == 2:
+        seg[:], fm[:] = 0, True                               # two rows of one segment
+    s_P = slip[np.clip(seg, 0, S - 1)]
+
+    def general(f, n):
+        return losses.rank_loss(f, s_P, n, temperature=t, f_mask_P=fm & (seg >= 0), n_mask_M=nm)
+
+    def by_segment(f, n):
+        return losses.rank_loss_segments(f, seg, slip, n, temperature=t, f_mask_P=fm, n_mask_M=nm)
+
+    (va, ga), (vb, gb) = (jax.jit(jax.value_and_grad(fn, argnums=(0, 1)))(f, n) for fn in (general, by_segment))
+    assert float(vb) == pytest.approx(float(va), rel=1e-5, abs=1e-6)
+    for x, y in zip(ga, gb):
+        if x.size:
+            assert float(jnp.max(jnp.abs(x - y))) <= 1e-4 * float(jnp.max(jnp.abs(x))) + 1e-7
+
+
+def test_rank_by_segment_edges():
+    f, n, slip, seg, fm, nm = _segment_case(50, 4, 8, seed=7)
+    kw = dict(temperature=0.1, n_mask_M=nm)
+    assert float(losses.rank_loss_segments(f[:1], seg[:1], slip, n, **kw)) == 0.0        # P < 2
+    assert float(losses.rank_loss_segments(f, np.full(50, -1, np.int32), slip, n, **kw)) == 0.0  # no row has a segment
+    bad = slip.copy()
+    bad[seg[fm & (seg >= 0)][0]] = np.nan                     # a NaN slip on a valid row shows
+    assert math.isnan(float(losses.rank_loss_segments(f, seg, bad, n, f_mask_P=fm, **kw)))
+    unused = np.concatenate([slip, [np.nan]])                  # a NaN slip no row has does not
+    assert math.isfinite(float(losses.rank_loss_segments(f, seg, unused, n, f_mask_P=fm, **kw)))
+
+
 def test_rows_searchsorted_matches_numpy():
     rng = np.random.default_rng(13)
     keys = np.sort(rng.integers(0, 5, size=(6, 11)).astype(float), axis=1)

@@ -91,6 +91,20 @@ def test_stage1_loss_is_finite_and_its_gradient_reaches_the_parts_it_trains(name
         assert terms["random_negatives"] > 0
 
 
+def test_rank_by_segment_gives_ours_the_same_loss_and_refuses_other_slips():
+    batch = _batch()
+    own = np.take_along_axis(batch["seg_slip"], batch["track_seg"], axis=1)
+    batch["track_slip"] = own.astype(np.float32)           # each pixel labelled with its interval's slip
+    _, plain, _ = _grads(_config("ours"), batch, 1)
+    _, fast, _ = _grads(_config("ours", **{"stage1.rank_by_segment": True}), batch, 1)
+    for k in ("loss", "rank", "mask", "mm"):
+        assert fast[k] == pytest.approx(plain[k], rel=1e-5), k
+    valid = np.flatnonzero(batch["track_mask"][0])
+    batch["track_slip"][0, valid[0]] += 0.01               # one valid pixel off its segment's slip
+    _, off, _ = _grads(_config("ours", **{"stage1.rank_by_segment": True}), batch, 1)
+    assert math.isnan(off["rank"]) and math.isnan(off["loss"])
+
+
 @pytest.mark.parametrize("name", NAMES)
 def test_stage2_fits_the_head_alone(name):
     grads, terms, _ = _grads(_config(name), _batch(), 2)

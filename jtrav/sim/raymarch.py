@@ -13,7 +13,8 @@ Outside the grid the terrain is the grid mirrored across its edges.
 the same algorithm as whole-array NumPy steps (every live ray one step at a time, compacting the
 finished ones). Both do the same float32 and float64 operations in the same order, so they give
 the same bits (tests/test_sim.py compares them); the compiled loop skips the per-step array
-temporaries, gathers and compaction, and is several times faster (benchmarks/sim_bench.py).
+temporaries, gathers and compaction: 2.3x faster on a default-preset frame (benchmarks/sim_bench.py),
+of which marching 16 rays side by side instead of one at a time gives 1.7x.
 """
 
 import dataclasses

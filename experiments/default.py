@@ -9,9 +9,10 @@ Stage 1 trains a 0.44M-parameter decoder (width 128, 2 blocks) and the proprio e
 steps of 8 images; stage 2 fits the quantile head on the calib sols for 200 steps. The paper's
 ~5M decoder is `--config.model.width=320 --config.model.depth=4 --config.model.heads=5`, about
 10x slower than this on a 2-core CPU. Expected: about 2 minutes of training on 2 CPU cores (the
-whole main job ~8-9 minutes from a fresh clone), then on the default world's test sols a protocol
-AUROC of ~0.68 and a slip-only AUROC of ~0.56 (docs/evaluation.md has the table, its intervals
-over test sols and the spread over five training seeds).
+whole main job ~7.5 minutes from a fresh clone), then on the default world's test sols, with the
+stereo geometry channels the main job appends to the tokens, a protocol AUROC of ~0.79 and a
+slip-only AUROC of ~0.69 (the README; docs/evaluation.md has the tables, their intervals over test
+sols and the spread over five training seeds).
 
 Arguments (`experiments/default.py:ARG`): `fake` trains on random batches (no dataset needed).
 """

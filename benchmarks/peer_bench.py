@@ -2,7 +2,7 @@
 
     pip install torch==2.13.0       # optional, for this benchmark only (CPU wheel; never a test
                                     # or runtime need of jtrav)
-    python benchmarks/peer_bench.py [--shapes default paper] [--steps 5] [--repeat 3] [--no-compile]
+    python benchmarks/peer_bench.py [--shapes default paper] [--steps 5] [--repeat 3] [--no-compile] [--by-segment]
 
 What a user who does not pick jtrav would train: the same decoder (in-projection, learned
 positions interpolated from the reference grid, pre-LN blocks with the same width, depth, heads
@@ -30,7 +30,10 @@ Then, per shape set, the three steps are timed alternately in the same process, 
 of --steps steps each (medians): jtrav (jax.jit, what `launch.py train` runs), PyTorch eager,
 and PyTorch with `torch.compile` on the model + loss (AOTAutograd, Inductor's C++ backend on
 CPU; skipped with a message if it fails here). Ratios are PyTorch time / jtrav time: > 1 means
-jtrav's step is faster.
+jtrav's step is faster. --by-segment adds jtrav's step with L_rank by segment (the opt-in
+config.stage1.rank_by_segment) as a fourth runner, on a batch whose track slips are their
+segments' (for every runner; the PyTorch side keeps the general L_rank), and prints the PyTorch
+steps against it too.
   default  the main job's shapes (experiments/default.py: width 128, depth 2, heads 4, batch 8,
            texture tokens 17 x 23 x 48, P = 384 track pixels, 96 negatives, 192 mask pixels)
   paper    the paper's decoder (width 320, depth 4, heads 5) on DINOv2 ViT-L/14 tokens
@@ -431,13 +434,15 @@ def check_equal(name, s, cfg, pure, graphdef, batch_np, tol, log):
         raise SystemExit(f"{name}: PyTorch and jtrav differ beyond {tol}: {bad}")
 
 
-def bench(name, s, cfg, *, steps, repeat, compile_, tol, log):
+def bench(name, s, cfg, *, steps, repeat, compile_, tol, log, by_segment=False):
     dtype = "float32"
     mcfg = ml_collections.ConfigDict(dict(s["model"], dtype=dtype))
     graphdef, pure = init_params(mcfg, feat_dim=s["dim"], psd_dim=s["psd"], seed=0)
     batch_np = fake_batch(np.random.default_rng(0), batch_size=s["batch"], grid=s["grid"], dim=s["dim"],
                           psd_dim=s["psd"], image_hw=s["image_hw"], feats_dtype=np.float16, **s["sizes"])
     batch_np["example_mask"][:] = True
+    if by_segment:  # every runner's track pixels carry their interval's slip, as the features job writes them
+        batch_np["track_slip"] = np.take_along_axis(batch_np["seg_slip"], batch_np["track_seg"], axis=1).astype(np.float32)
     check_equal(name, s, cfg, pure, graphdef, batch_np, tol, log)
 
     s1, s2 = cfg.stage1, cfg.stage2
@@ -465,6 +470,16 @@ def bench(name, s, cfg, *, steps, repeat, compile_, tol, log):
         jax.block_until_ready(m)
 
     runners["jtrav"] = (jtrav1, jtrav2)
+    if by_segment:  # the same step with L_rank by segment (config.stage1.rank_by_segment)
+        step1s = ts.make_train_step(graphdef, functools.partial(objectives.ours_loss, rank_by_segment=True, **kw),
+                                    tx1, sched1, mesh)
+        box["s1s"] = ts.init_state_on(mesh, tx1, {k: pure[k] for k in ("decoder", "proprio")}, {"head": pure["head"]})
+
+        def jtrav1s():
+            box["s1s"], m = step1s(box["s1s"], jb, rng)
+            jax.block_until_ready(m)
+
+        runners["jtrav by segment"] = (jtrav1s, jtrav2)
     tb = to_long(to_torch(batch_np))
     modes = ["eager"] + (["compile"] if compile_ else [])
     for mode in modes:
@@ -594,6 +609,9 @@ def main(argv=None):
     ap.add_argument("--repeat", type=int, default=3, help="rounds, the runners alternating")
     ap.add_argument("--no-compile", action="store_true", help="leave torch.compile out")
     ap.add_argument("--tol", type=float, default=1e-4, help="largest relative difference accepted by the check")
+    ap.add_argument("--by-segment", action="store_true",
+                    help="also time jtrav's step with L_rank by segment (config.stage1.rank_by_segment); every "
+                         "runner then gets track slips that are their segments' (the PyTorch side keeps the general L_rank)")
     ap.add_argument("--breakdown", action="store_true",
                     help="only jtrav's stage-1 step in parts (decoder, rank, mask, multimodal), no PyTorch")
     args = ap.parse_args(argv)
@@ -613,12 +631,16 @@ def main(argv=None):
     rows = []
     for name in args.shapes:
         med, comp = bench(name, sets[name], cfg, steps=args.steps, repeat=args.repeat,
-                          compile_=not args.no_compile, tol=args.tol, log=log)
+                          compile_=not args.no_compile, tol=args.tol, log=log, by_segment=args.by_segment)
         rows.append((name, med, comp))
         j1, j2 = med["jtrav"]
         for k, (a, b) in med.items():
-            log(f"{name:8s} {k:14s} stage1 {a * 1e3:9.1f} ms  x{a / j1:5.2f}   stage2 {b * 1e3:8.1f} ms  x{b / j2:5.2f}"
+            log(f"{name:8s} {k:16s} stage1 {a * 1e3:9.1f} ms  x{a / j1:5.2f}   stage2 {b * 1e3:8.1f} ms  x{b / j2:5.2f}"
                 f"   (first two steps {comp[k]:.1f} s)")
+        if "jtrav by segment" in med:
+            js = med["jtrav by segment"][0]
+            log(f"{name:8s} stage 1 against jtrav by segment: " + ", ".join(
+                f"{k} x{a / js:.2f}" for k, (a, _) in med.items() if k.startswith("torch")))
     log(f"load {os.getloadavg()[0]:.2f}. Ratios: PyTorch step time / jtrav step time (> 1: jtrav faster).")
     return 0
 

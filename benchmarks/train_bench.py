@@ -2,6 +2,7 @@
 
     python benchmarks/train_bench.py [--shapes default paper] [--batch N] [--dtype float32|bfloat16]
     python benchmarks/train_bench.py --loop [--shapes default] [--loop-steps 100] [--loop-repeat 3]
+    python benchmarks/train_bench.py --xla-flags=--xla_cpu_experimental_ynn_fusion_type= [--repeat 3]
 
 For each shape set, one stage-1 train step (decoder + proprio encoder, all three losses, AdamW,
 over every local device) is compiled once; FLOPs per step come from XLA's own cost analysis of
@@ -16,6 +17,10 @@ in the same run (best of --repeat), so the ratio compares like with like on one 
 Random batches (jtrav/fake_data.py); nothing is read from disk. --rank both times the step with
 L_rank by losses.rank_loss and by losses.rank_loss_segments (config.stage1.rank_by_segment; the
 batches' track slips are then their segments', as the features job writes them) one after the other.
+
+--xla-flags FLAGS runs this script in child processes (XLA reads its flags once per process),
+alternately without and with FLAGS added to XLA_FLAGS, --repeat rounds, and prints each step's
+median time both ways and their ratio (the other flags are passed on to the children).
 
 --loop times the training loop's host side instead, in steps/s over --loop-steps steps, each
 step putting a host batch on the devices as `jtrav.train.run_stage` does: `per-step` reads every
@@ -183,6 +188,34 @@ def bench(name, s, cfg, *, dtype, steps, warmup, by_segment=False):
                 flops_per_s=flops_total / dt, loss=float(m["loss"]))
 
 
+def compare_flags(args, argv):
+    """Step times of child runs of this script, alternately with XLA_FLAGS as the caller has them
+    and with args.xla_flags added; medians per shape set and their ratio."""
+    import re
+    import subprocess
+
+    child = [a for i, a in enumerate(argv) if not (a.startswith("--xla-flags") or (i and argv[i - 1] == "--xla-flags"))]
+    child = [sys.executable, os.path.abspath(__file__), *child, "--repeat", "1"]
+    base = os.environ.get("XLA_FLAGS", "")
+    variants = {"without": base, "with": f"{base} {args.xla_flags}".strip()}
+    times = {k: {} for k in variants}
+    for r in range(args.repeat):
+        for k, flags in variants.items():
+            out = subprocess.run(child, env=dict(os.environ, XLA_FLAGS=flags), capture_output=True, text=True)
+            if out.returncode != 0:
+                raise SystemExit(f"train_bench with XLA_FLAGS={flags!r} failed:\n{out.stderr[-2000:]}")
+            for line in out.stdout.splitlines():
+                m = re.match(r"^(\w+(?: seg)?)\s+\d+\s+\d+\s+\d+\s+[\d,]+\s+[\d.]+\s+([\d.]+)", line)
+                if m:
+                    times[k].setdefault(m.group(1), []).append(float(m.group(2)))
+            print(f"round {r + 1} {k:7s} XLA_FLAGS={flags!r}: " + ", ".join(
+                f"{n} {v[-1]:.1f} ms" for n, v in times[k].items()), flush=True)
+    for n in times["without"]:
+        a, b = float(np.median(times["without"][n])), float(np.median(times["with"][n]))
+        print(f"{n:12s} step without {a:9.1f} ms, with {b:9.1f} ms: {a / b:.2f}x (medians of {args.repeat})")
+    return 0
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
@@ -203,7 +236,12 @@ def main(argv=None):
                     help="time the loop (per-step metric reads vs the log window) instead of the step")
     ap.add_argument("--loop-steps", type=int, default=100, help="steps per timed loop")
     ap.add_argument("--loop-repeat", type=int, default=3, help="alternations of the two loops (median)")
+    ap.add_argument("--xla-flags", default=None, metavar="FLAGS",
+                    help="time the step in child processes, alternately without and with these XLA_FLAGS "
+                         "(e.g. --xla_cpu_experimental_ynn_fusion_type=), --repeat rounds, and print the ratio")
     args = ap.parse_args(argv)
+    if args.xla_flags is not None:
+        return compare_flags(args, argv if argv is not None else sys.argv[1:])
     backend = jax.default_backend()
     dtype = args.dtype or ("float32" if backend == "cpu" else "bfloat16")
     print(f"backend {backend}: {jax.device_count()} x {jax.devices()[0].device_kind}, compute dtype {dtype}")

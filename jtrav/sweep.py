@@ -129,8 +129,11 @@ def calib_auroc(wd) -> float:
 def _launch(job: dict, log) -> dict:
     wd = pathlib.Path(job["workdir"])
     wd.mkdir(parents=True, exist_ok=True)
-    env = dict(os.environ, PYTHONPATH=str(ROOT), JAX_COMPILATION_CACHE_DIR=str(job["jax_cache"]),
-               JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="1")
+    # the runs of a sweep compile the same programs: one persistent compilation cache for all of
+    # them (the workdir's, unless the caller set one), every program cached however quick its
+    # compile (XLA:CPU compiles most of them in under a second)
+    env = dict({"JAX_COMPILATION_CACHE_DIR": str(job["jax_cache"]), "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0"},
+               **os.environ, PYTHONPATH=str(ROOT))
     t0 = time.time()
     log(f"start  {job['row']} c{job['candidate']} seed {job['seed']} -> {wd}")
     with open(wd / "sweep.log", "a") as out:
@@ -268,7 +271,7 @@ def job_commands(tables, workdir, *, seeds, quick=False, data=None, rows=None, l
             waiting.append(r)
         else:
             jobs += [job(r, c["candidate"], s) for s in seeds]
-    env = (f"PYTHONPATH={shlex.quote(str(ROOT))} JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=1 "
+    env = (f"PYTHONPATH={shlex.quote(str(ROOT))} JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=0 "
            f"JAX_COMPILATION_CACHE_DIR={shlex.quote(str(workdir / 'jax_cache'))}")
     lines = []
     for j in jobs:

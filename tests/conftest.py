@@ -1,8 +1,10 @@
+import atexit
 import contextlib
 import fcntl
 import os
 import pathlib
 import shutil
+import tempfile
 
 import pytest
 
@@ -13,6 +15,20 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 # starts, and every subprocess a test starts inherits it. Flags a user set come after it and win.
 FAST_XLA = "--xla_backend_optimization_level=0"
 os.environ["XLA_FLAGS"] = f"{FAST_XLA} {os.environ.get('XLA_FLAGS', '')}".strip()
+# One persistent XLA compilation cache for the jobs the tests start as subprocesses (they inherit
+# it): many of them train, evaluate or export the same tiny models, so only the first compile of
+# each program is paid. The test processes themselves do not use it (see pytest_configure): their
+# many small programs are each compiled once, and writing them all to the cache cost more than it
+# saved. The folder is made by the first process to import this file (under pytest-xdist, the
+# controller, whose workers inherit it) and removed by that process at exit; a cache folder the
+# user set is used as it is. Entries are keyed by the program and the compiler's flags, so a
+# cached executable is the one a compile would give: results are unchanged.
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    _XLA_CACHE = tempfile.mkdtemp(prefix="jtrav_tests_xla_cache_")
+    atexit.register(shutil.rmtree, _XLA_CACHE, True)
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = _XLA_CACHE
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")  # tiny programs too
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
 # Everything the tests read ships in the repository (tests/fixtures/README.md says where each file came from).
 FIXTURES = ROOT / "tests" / "fixtures"
 NAVCAM_JSON = FIXTURES / "m2020_navcam_left_sol629.json"
@@ -120,6 +136,12 @@ SLOW_TESTS = {
 # xdist hands out the files with the most tests first instead). Without xdist the order is pytest's.
 LONG_FILES_FIRST = ["test_sweep.py", "test_train.py", "test_distributed.py", "test_objectives.py",
                     "test_interrupt.py", "test_drive.py", "test_export.py", "test_inference.py"]
+
+
+def pytest_configure(config):
+    import jax
+
+    jax.config.update("jax_enable_compilation_cache", False)  # this process only; subprocesses read the env
 
 
 def pytest_collection_modifyitems(config, items):

@@ -58,7 +58,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from train_bench import shape_sets  # noqa: E402
+from train_bench import shape_args, shape_sets  # noqa: E402
 
 from jtrav import losses as jl  # noqa: E402
 from jtrav import objectives, parallel  # noqa: E402
@@ -603,8 +603,7 @@ def breakdown(name, s, cfg, *, steps, log):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
-    ap.add_argument("--shapes", nargs="+", default=["default", "paper"], choices=["default", "paper", "smoke"])
-    ap.add_argument("--batch", type=int, default=None, help="global batch of the paper shapes (default 2 on CPU)")
+    shape_args(ap)
     ap.add_argument("--steps", type=int, default=5, help="timed steps per round")
     ap.add_argument("--repeat", type=int, default=3, help="rounds, the runners alternating")
     ap.add_argument("--no-compile", action="store_true", help="leave torch.compile out")

@@ -44,7 +44,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from train_bench import _setup, shape_sets  # noqa: E402
+from train_bench import _setup, shape_args, shape_sets  # noqa: E402
 
 from jtrav import parallel  # noqa: E402
 from jtrav import train_step as ts  # noqa: E402
@@ -239,8 +239,7 @@ def report(r, top, log=print):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
-    ap.add_argument("--shapes", nargs="+", default=["default", "paper"], choices=["default", "paper", "smoke"])
-    ap.add_argument("--batch", type=int, default=None, help="global batch of the paper shapes (default 2 on CPU)")
+    shape_args(ap)
     ap.add_argument("--steps", type=int, default=3, help="traced steps (times are per step)")
     ap.add_argument("--rank", choices=("general", "segment"), default="general",
                     help="L_rank by losses.rank_loss or by rank_loss_segments (config.stage1.rank_by_segment)")

@@ -67,6 +67,12 @@ def shape_sets(paper_batch):
     return {"default": default, "paper": paper, "smoke": smoke}, cfg
 
 
+def shape_args(ap):
+    """--shapes and --batch, as the benchmarks built on these shape sets take them."""
+    ap.add_argument("--shapes", nargs="+", default=["default", "paper"], choices=["default", "paper", "smoke"])
+    ap.add_argument("--batch", type=int, default=None, help="global batch of the paper shapes (default 2 on CPU)")
+
+
 def matmul_peak(dtype, n, repeat):
     """Best-of-repeat FLOP/s of an n x n x n matmul (2 n^3 flops)."""
     a = jax.random.normal(jax.random.key(0), (n, n), dtype)

@@ -17,9 +17,9 @@ FAST_XLA = "--xla_backend_optimization_level=0"
 os.environ["XLA_FLAGS"] = f"{FAST_XLA} {os.environ.get('XLA_FLAGS', '')}".strip()
 # One persistent XLA compilation cache for the jobs the tests start as subprocesses (they inherit
 # it): many of them train, evaluate or export the same tiny models, so only the first compile of
-# each program is paid. The test processes themselves do not use it (see pytest_configure): their
-# many small programs are each compiled once, and writing them all to the cache cost more than it
-# saved. The folder is made by the first process to import this file (under pytest-xdist, the
+# each program is paid. The test processes themselves do not use it (see pytest_configure): most
+# of their many small programs are compiled once in one process, so caching them would only add
+# writes (one full run with them cached was slower, on a VM whose speed drifted). The folder is made by the first process to import this file (under pytest-xdist, the
 # controller, whose workers inherit it) and removed by that process at exit; a cache folder the
 # user set is used as it is. Entries are keyed by the program and the compiler's flags, so a
 # cached executable is the one a compile would give: results are unchanged.

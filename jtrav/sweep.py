@@ -126,14 +126,18 @@ def calib_auroc(wd) -> float:
         return float(jm.hazard_metrics(score, unsafe, threshold=float(np.median(score)))["auroc"])
 
 
+def run_env(job: dict, environ) -> dict:
+    """The environment of one run's process. The runs of a sweep compile the same programs: one
+    persistent compilation cache for all of them (the workdir's, unless the caller set one), every
+    program cached however quick its compile (XLA:CPU compiles most in under a second)."""
+    return {"JAX_COMPILATION_CACHE_DIR": str(job["jax_cache"]), "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
+            **environ, "PYTHONPATH": str(ROOT)}
+
+
 def _launch(job: dict, log) -> dict:
     wd = pathlib.Path(job["workdir"])
     wd.mkdir(parents=True, exist_ok=True)
-    # the runs of a sweep compile the same programs: one persistent compilation cache for all of
-    # them (the workdir's, unless the caller set one), every program cached however quick its
-    # compile (XLA:CPU compiles most of them in under a second)
-    env = dict({"JAX_COMPILATION_CACHE_DIR": str(job["jax_cache"]), "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0"},
-               **os.environ, PYTHONPATH=str(ROOT))
+    env = run_env(job, os.environ)
     t0 = time.time()
     log(f"start  {job['row']} c{job['candidate']} seed {job['seed']} -> {wd}")
     with open(wd / "sweep.log", "a") as out:

@@ -18,17 +18,16 @@ os.environ["XLA_FLAGS"] = f"{FAST_XLA} {os.environ.get('XLA_FLAGS', '')}".strip(
 # One persistent XLA compilation cache for the jobs the tests start as subprocesses (they inherit
 # it): many of them train, evaluate or export the same tiny models, so only the first compile of
 # each program is paid. The test processes themselves do not use it (see pytest_configure): most
-# of their many small programs are compiled once in one process, so caching them would only add
-# writes (one full run with them cached was slower, on a VM whose speed drifted). The folder is made by the first process to import this file (under pytest-xdist, the
-# controller, whose workers inherit it) and removed by that process at exit; a cache folder the
-# user set is used as it is. Entries are keyed by the program and the compiler's flags, so a
-# cached executable is the one a compile would give: results are unchanged.
+# of their many small programs are compiled once, in one process. The folder is made by the first
+# process to import this file (under pytest-xdist the controller, whose workers inherit it) and
+# removed by that process at exit; a cache folder the user set is used as it is. Entries are keyed
+# by the program and the compiler's flags: a cached executable is the one a compile would give.
 if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
     _XLA_CACHE = tempfile.mkdtemp(prefix="jtrav_tests_xla_cache_")
     atexit.register(shutil.rmtree, _XLA_CACHE, True)
     os.environ["JAX_COMPILATION_CACHE_DIR"] = _XLA_CACHE
-    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")  # tiny programs too
-    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")  # tiny programs too
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
 # Everything the tests read ships in the repository (tests/fixtures/README.md says where each file came from).
 FIXTURES = ROOT / "tests" / "fixtures"
 NAVCAM_JSON = FIXTURES / "m2020_navcam_left_sol629.json"

@@ -153,9 +153,8 @@ def _wait(*procs):
 @pytest.fixture(scope="module")
 def runs(tiny, tmp_path_factory):
     root = tmp_path_factory.mktemp("dist_runs")
-    cache = dict(JAX_COMPILATION_CACHE_DIR=str(root / "cache"), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
-                 JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
-    two_devices = dict(XLA_FLAGS=f"--xla_force_host_platform_device_count=2 {FAST_XLA}", **cache)
+    # every process here compiles into conftest's session compilation cache (through os.environ)
+    two_devices = dict(XLA_FLAGS=f"--xla_force_host_platform_device_count=2 {FAST_XLA}")
     port = _free_port()
     one = _train(root / "A", tiny, two_devices)
     two = [_train(root / "B", tiny, dict(XLA_FLAGS=FAST_XLA), "--coordinator", f"127.0.0.1:{port}",

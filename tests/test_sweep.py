@@ -214,3 +214,14 @@ def test_the_calib_choice_is_made_in_one_place_for_the_sweep_and_its_job_list(tm
     lines, waiting = sweep.job_commands(tables, tmp_path, seeds=[0, 1], data=tmp_path / "feats", log=lambda *a: None)
     assert waiting == [] and len(lines) == 1 and "runs/a/c1/seed_1" in lines[0] and '"candidate": 1' in lines[0]
     assert "choose(" in inspect.getsource(sweep.run_sweep)
+
+
+def test_a_run_process_gets_the_sweeps_cache_unless_the_caller_set_one():
+    from jtrav import sweep
+
+    job = {"jax_cache": "/w/jax_cache"}
+    env = sweep.run_env(job, {"PYTHONPATH": "/elsewhere", "HOME": "/h"})      # a PYTHONPATH of the caller's is replaced
+    assert env["PYTHONPATH"] == str(ROOT) and env["HOME"] == "/h"
+    assert env["JAX_COMPILATION_CACHE_DIR"] == "/w/jax_cache" and env["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] == "0"
+    mine = sweep.run_env(job, {"JAX_COMPILATION_CACHE_DIR": "/mine", "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "2"})
+    assert mine["JAX_COMPILATION_CACHE_DIR"] == "/mine" and mine["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] == "2"

@@ -69,11 +69,10 @@ def learning_results(learning_proc):
     return _results(learning_proc)
 
 
-def _env(cache):
-    # One persistent compilation cache for every training process here: the three runs compile
-    # identical programs, so only the first pays XLA:CPU's compile time.
-    return dict(os.environ, PYTHONPATH=str(ROOT), XLA_FLAGS=FAST_XLA, JAX_COMPILATION_CACHE_DIR=str(cache),
-                JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0", JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
+def _env():
+    # the training processes here compile identical programs: conftest's session compilation
+    # cache (inherited through os.environ) makes only the first pay XLA:CPU's compile time
+    return dict(os.environ, PYTHONPATH=str(ROOT), XLA_FLAGS=FAST_XLA)
 
 
 def _launch(env, *args, timeout=300):
@@ -92,7 +91,7 @@ def ci(ci_features, tmp_path_factory):
     runs both jobs to the end and compares every file), so they are not made a second time here;
     the run is trained, and evaluated below, through launch.py."""
     root = tmp_path_factory.mktemp("e2e")
-    env = _env(root / "jax_cache")
+    env = _env()
     shutil.copytree(ci_features, root / "features")
     train_args = ["train", "--config", SMOKE, "--workdir", None, f"--config.data.dir={root / 'features'}",
                   "--no-progress"]
